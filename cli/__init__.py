@@ -1,0 +1,1 @@
+"""The thin Typer layer of the `polarbev` command. No model or metric logic lives here."""

@@ -1,0 +1,151 @@
+"""Read the 13 JSON tables of a nuScenes version folder and look records up by token.
+
+This is the only place that parses the tables. It imports neither numpy nor torch, so that the metric
+(which loads GT from the tables) starts fast. Every reference that callers follow goes through
+`NuScenesTables.get`, which turns a dangling token into a one-line `UserError` naming the table, the
+token and the field it came from.
+
+Tables are parsed lazily, on first use, with `orjson` when it is installed (several times faster than the
+standard library on the 1 GB of trainval tables) and `json` otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Iterable
+
+from polarbevdet.data.classes import TABLE_NAMES
+from polarbevdet.errors import UserError
+
+try:  # optional accelerator; identical results
+    import orjson as _orjson
+except ImportError:  # pragma: no cover - depends on the environment
+    _orjson = None
+
+Record = dict[str, Any]
+
+
+def _parse_json_file(path: Path) -> Any:
+    data = path.read_bytes()
+    try:
+        if _orjson is not None:
+            try:
+                return _orjson.loads(data)
+            except _orjson.JSONDecodeError:
+                pass  # orjson rejects NaN literals; fall back to the permissive parser for the message
+        return json.loads(data)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: not valid JSON ({exc})") from None
+
+
+def read_json_file(path: str | os.PathLike, what: str = "JSON file") -> Any:
+    """Parse a JSON file, with a one-line error if it is missing or malformed."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: {what} not found")
+    return _parse_json_file(path)
+
+
+def safe_data_path(dataroot: str | os.PathLike, relative: str, what: str) -> Path:
+    """Resolve a file name taken from the tables; it must stay inside the dataroot.
+
+    `what` names the record and field the name came from (for the error message).
+    """
+    root = Path(dataroot).resolve()
+    if not isinstance(relative, str) or not relative or os.path.isabs(relative):
+        raise UserError(f"{what}: file name {relative!r} must be a relative path inside the dataroot {root}")
+    candidate = (root / relative).resolve()
+    if candidate != root and root not in candidate.parents:
+        raise UserError(f"{what}: file name {relative!r} escapes the dataroot {root}")
+    return candidate
+
+
+class NuScenesTables:
+    """The tables of `<dataroot>/<version>/`, parsed on demand and indexed by token."""
+
+    def __init__(self, dataroot: str | os.PathLike, version: str) -> None:
+        self.dataroot = Path(dataroot)
+        self.version = version
+        if not self.dataroot.is_dir():
+            raise UserError(f"dataroot {self.dataroot}: folder not found")
+        if not version or "/" in version or "\\" in version or version in (".", ".."):
+            raise UserError(f"version {version!r}: expected a folder name such as v1.0-trainval")
+        self.table_dir = self.dataroot / version
+        if not self.table_dir.is_dir():
+            found = sorted(p.name for p in self.dataroot.iterdir() if p.is_dir() and (p / "sample.json").is_file())
+            hint = f" (version folders here: {', '.join(found)})" if found else ""
+            raise UserError(f"version {version!r}: folder {self.table_dir} not found{hint}")
+        missing = [n for n in TABLE_NAMES if not (self.table_dir / f"{n}.json").is_file()]
+        if missing:
+            raise UserError(f"{self.table_dir}: missing table(s) {', '.join(n + '.json' for n in missing)}")
+        self._tables: dict[str, list[Record]] = {}
+        self._index: dict[str, dict[str, int]] = {}
+
+    # -- loading -------------------------------------------------------------------------------------
+    def table(self, name: str) -> list[Record]:
+        """All records of a table, in file order."""
+        if name not in self._tables:
+            if name not in TABLE_NAMES:
+                raise KeyError(name)
+            path = self.table_dir / f"{name}.json"
+            records = _parse_json_file(path)
+            if not isinstance(records, list):
+                raise UserError(f"{path}: expected a JSON list of records, got {type(records).__name__}")
+            self._tables[name] = records
+        return self._tables[name]
+
+    def index(self, name: str) -> dict[str, int]:
+        """token -> position in `table(name)`; duplicate or missing tokens are errors."""
+        if name not in self._index:
+            records = self.table(name)
+            try:
+                idx = {rec["token"]: i for i, rec in enumerate(records)}
+            except (KeyError, TypeError):
+                bad = next(i for i, r in enumerate(records) if not isinstance(r, dict) or "token" not in r)
+                raise UserError(f"table {name}: record #{bad} has no 'token' field") from None
+            if len(idx) != len(records):
+                seen: set[str] = set()
+                dup = next(r["token"] for r in records if r["token"] in seen or seen.add(r["token"]))
+                raise UserError(f"table {name}: token {dup} appears more than once")
+            self._index[name] = idx
+        return self._index[name]
+
+    def load(self, names: Iterable[str] = TABLE_NAMES) -> "NuScenesTables":
+        """Parse and index the given tables now (all 13 by default)."""
+        for n in names:
+            self.index(n)
+        return self
+
+    # -- lookup --------------------------------------------------------------------------------------
+    def get(self, name: str, token: str, source: tuple[str, str, str] | None = None) -> Record:
+        """The record of table `name` with `token`.
+
+        `source` = (table, token, field) of the record whose field holds the reference; it makes the
+        error for a dangling token name where the reference came from.
+        """
+        pos = self.index(name).get(token) if isinstance(token, str) else None
+        if pos is None:
+            if source is None:
+                raise UserError(f"table {name}: no record with token {token!r}")
+            src_table, src_token, field = source
+            raise UserError(
+                f"table {src_table}: record {src_token} field '{field}' refers to {token!r}, "
+                f"which is not in table {name}"
+            )
+        return self._tables[name][pos]
+
+    def field(self, name: str, record: Record, field: str) -> Any:
+        """`record[field]`, with a one-line error naming the table and token when it is absent."""
+        try:
+            return record[field]
+        except KeyError:
+            raise UserError(f"table {name}: record {record.get('token', '?')} has no field '{field}'") from None
+
+    def follow(self, name: str, record: Record, field: str, target: str) -> Record:
+        """Follow the reference `record[field]` of table `name` into table `target`."""
+        return self.get(target, self.field(name, record, field), source=(name, record.get("token", "?"), field))
+
+    def data_path(self, relative: str, what: str) -> Path:
+        return safe_data_path(self.dataroot, relative, what)

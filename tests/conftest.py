@@ -1,0 +1,54 @@
+"""Shared test fixtures: paths to ../shared and the nuscenes-devkit oracle environment."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("POLARBEV_SHARED", REPO.parent / "shared"))
+FIXTURES = SHARED / "fixtures"
+REAL_A = FIXTURES / "nuscenes-real-a"
+REAL_B = FIXTURES / "nuscenes-real-b"
+REALGT_MINIVAL = FIXTURES / "nuscenes-realgt-minival"
+DATA_SAMPLES = REPO / "data_samples"
+
+
+def _require(path: Path) -> Path:
+    if not path.exists():
+        if os.environ.get("CI"):
+            pytest.fail(f"{path} is missing: CI must have ../shared beside the clone")
+        pytest.skip(f"{path} not available")
+    return path
+
+
+@pytest.fixture(scope="session")
+def real_a() -> Path:
+    return _require(REAL_A)
+
+
+@pytest.fixture(scope="session")
+def real_b() -> Path:
+    return _require(REAL_B)
+
+
+@pytest.fixture(scope="session")
+def realgt_minival() -> Path:
+    return _require(REALGT_MINIVAL)
+
+
+@pytest.fixture(scope="session")
+def devkit_python() -> str:
+    """Python of the second environment with nuscenes-devkit==1.2.0 (numpy < 2), made by .ci/run.
+
+    Oracle scripts run there as subprocesses (tests/devkit/*.py). Locally the tests skip when the
+    environment is absent; in CI (CI set) its absence is a failure, so these tests always run there.
+    """
+    exe = os.environ.get("POLARBEV_DEVKIT_PYTHON", "")
+    if not exe or not Path(exe).exists():
+        if os.environ.get("CI"):
+            pytest.fail("POLARBEV_DEVKIT_PYTHON is not set to the devkit environment (see .ci/run)")
+        pytest.skip("nuscenes-devkit environment not available (set POLARBEV_DEVKIT_PYTHON)")
+    return exe
