@@ -1,0 +1,37 @@
+"""Read sensor files: LIDAR_TOP `.pcd.bin` point clouds and camera JPEGs."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from polarbevdet.errors import UserError
+
+LIDAR_POINT_DIMS = 5  # float32 x, y, z (lidar frame, m), intensity, ring index
+
+
+def read_lidar_points(path: str | os.PathLike) -> np.ndarray:
+    """nuScenes LIDAR_TOP sweep -> (P, 5) float32 [x, y, z, intensity, ring] in the lidar frame."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: LiDAR file not found")
+    raw = np.fromfile(path, dtype=np.float32)
+    if raw.size % LIDAR_POINT_DIMS:
+        raise UserError(f"{path}: size {raw.size * 4} bytes is not a multiple of {LIDAR_POINT_DIMS} float32 values")
+    return raw.reshape(-1, LIDAR_POINT_DIMS)
+
+
+def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
+    """Camera image -> (H, W, 3) uint8 RGB."""
+    from PIL import Image
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: image file not found")
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB"))
+    except OSError as exc:
+        raise UserError(f"{path}: not a readable image ({exc})") from None
