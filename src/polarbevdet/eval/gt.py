@@ -1,0 +1,101 @@
+"""Ground truth and ego positions of the evaluated samples, from the tables (spec §2, §4.1).
+
+GT boxes come from `polarbevdet.data.annotations.load_annotations` (category mapping, attributes, the
+devkit's velocity rule, table order); here they are flattened into one `BoxArrays` in sample order, with
+`num_pts = num_lidar_pts + num_radar_pts` and score -1, plus the bicycle racks of each sample.
+
+Ego position: the ego pose of each sample's key-frame LIDAR_TOP `sample_data` (the devkit's
+`sample['data']['LIDAR_TOP']`: of several key-frame records of one channel the last in table order wins).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from polarbevdet.data.annotations import load_annotations
+from polarbevdet.data.classes import ATTRIBUTES, CLASS_INDEX, LIDAR_CHANNEL
+from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.errors import UserError
+from polarbevdet.eval.boxes import NO_ATTRIBUTE, BoxArrays
+
+_ATTR_INDEX = {name: i for i, name in enumerate(ATTRIBUTES)}
+_ATTR_INDEX[""] = NO_ATTRIBUTE
+
+
+@dataclass
+class Racks:
+    """Bicycle racks of the evaluated samples (all of them, unfiltered)."""
+
+    sample: np.ndarray  # R int64
+    translation: np.ndarray  # R, 3
+    size: np.ndarray  # R, 3  w, l, h
+    rotation: np.ndarray  # R, 4
+
+
+def load_ground_truth(tables: NuScenesTables, sample_tokens: Sequence[str]) -> tuple[BoxArrays, Racks]:
+    """GT boxes (10 classes) and bicycle racks of `sample_tokens`; `sample` indexes `sample_tokens`."""
+    ann = load_annotations(tables, sample_tokens)
+    parts, racks = [], []
+    for s, tok in enumerate(sample_tokens):
+        a = ann[tok]
+        n = len(a)
+        parts.append(BoxArrays(
+            sample=np.full(n, s, dtype=np.int64),
+            label=np.fromiter(map(CLASS_INDEX.__getitem__, a.detection_names), dtype=np.int64, count=n),
+            translation=a.translation, size=a.size_wlh, rotation=a.rotation, velocity=a.velocity,
+            attribute=np.fromiter(map(_ATTR_INDEX.__getitem__, a.attribute_names), dtype=np.int64, count=n),
+            score=np.full(n, -1.0), num_pts=a.num_lidar_pts + a.num_radar_pts,
+        ))
+        r = a.rack_translation.shape[0]
+        racks.append((np.full(r, s, dtype=np.int64), a.rack_translation, a.rack_size_wlh, a.rack_rotation))
+    gt = BoxArrays.concatenate(parts)
+    if racks:
+        rk = Racks(*(np.concatenate([r[i] for r in racks]) for i in range(4)))
+    else:
+        rk = Racks(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)))
+    return gt, rk
+
+
+def lidar_ego_translations(tables: NuScenesTables, sample_tokens: Sequence[str]) -> np.ndarray:
+    """Global ego position at each sample's key-frame LIDAR_TOP. Shape S, 3."""
+    want = {t: i for i, t in enumerate(sample_tokens)}
+    channel_of_cs: dict[str, str] = {}
+    sensors = {tables.field("sensor", s, "token"): s for s in tables.table("sensor")}
+    for cs in tables.table("calibrated_sensor"):
+        stok = tables.field("calibrated_sensor", cs, "sensor_token")
+        sensor = sensors.get(stok) if isinstance(stok, str) else None
+        if sensor is None:
+            tables.follow("calibrated_sensor", cs, "sensor_token", "sensor")
+        channel_of_cs[cs["token"]] = tables.field("sensor", sensor, "channel")
+    lidar_sd: list[dict | None] = [None] * len(sample_tokens)
+    for sd in tables.table("sample_data"):
+        try:
+            if not sd["is_key_frame"]:
+                continue
+            s = want.get(sd["sample_token"])
+        except (KeyError, TypeError):
+            missing = "is_key_frame" if "is_key_frame" not in sd else "sample_token"
+            raise UserError(f"table sample_data: record {sd.get('token', '?')} has no field '{missing}'") from None
+        if s is None:
+            continue
+        cs_tok = tables.field("sample_data", sd, "calibrated_sensor_token")
+        channel = channel_of_cs.get(cs_tok) if isinstance(cs_tok, str) else None
+        if channel is None:
+            tables.follow("sample_data", sd, "calibrated_sensor_token", "calibrated_sensor")
+        if channel == LIDAR_CHANNEL:
+            lidar_sd[s] = sd  # the last key frame of the channel wins, as in the devkit's reverse index
+    out = np.empty((len(sample_tokens), 3), dtype=np.float64)
+    for s, sd in enumerate(lidar_sd):
+        if sd is None:
+            raise UserError(f"table sample_data: sample {sample_tokens[s]} has no key-frame {LIDAR_CHANNEL} record "
+                            "(needed for the ego position of the range filter)")
+        pose = tables.follow("sample_data", sd, "ego_pose_token", "ego_pose")
+        t = tables.field("ego_pose", pose, "translation")
+        if not (isinstance(t, list) and len(t) == 3 and all(isinstance(x, (int, float)) for x in t)):
+            raise UserError(f"table ego_pose: record {pose.get('token', '?')} field 'translation' = {t!r}: "
+                            "expected 3 numbers")
+        out[s] = t
+    return out

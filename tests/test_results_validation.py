@@ -1,0 +1,244 @@
+"""Every rule of the results-file validation (spec §3 and issue 3): one line per violation naming the sample
+token, box index and field; nothing evaluated or written when a rule is broken."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+import polarbevdet.eval.results as results_mod
+from metric_cases import compare_summaries
+from metric_tables import Ann, Frame, Scene, write_dataroot
+from polarbevdet.errors import UserError
+from polarbevdet.eval.evaluate import evaluate_results
+from polarbevdet.eval.results import ResultsValidationError, box_violations
+
+V = "v1.0-val-test"
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    r = tmp_path_factory.mktemp("valroot")
+    scenes = [Scene("scene-a", [Frame(boxes=[Ann("vehicle.car", (10.0, 0.0, 1.0))]) for _ in range(2)]),
+              Scene("scene-b", [Frame(boxes=[Ann("vehicle.car", (5.0, 5.0, 1.0))])])]
+    info = write_dataroot(r, V, scenes, splits={"a": ["scene-a"], "ab": ["scene-a", "scene-b"]})
+    return r, info["samples"]
+
+
+def good_box(tok, **over):
+    b = {"sample_token": tok, "translation": [10.0, 0.0, 1.0], "size": [2.0, 4.0, 1.5],
+         "rotation": [1.0, 0.0, 0.0, 0.0], "velocity": [0.0, 0.0], "detection_name": "car",
+         "attribute_name": "vehicle.parked", "detection_score": 0.5}
+    b.update(over)
+    return b
+
+
+def evaluate(root, tmp_path, results, split="a", meta=True, raw=None):
+    r, _ = root
+    path = tmp_path / "r.json"
+    doc = {"results": results}
+    if meta:
+        doc["meta"] = {"use_camera": True}
+    path.write_text(raw if raw is not None else json.dumps(doc))
+    return evaluate_results(path, r, V, split)
+
+
+def violations(root, tmp_path, results, **kw):
+    with pytest.raises(ResultsValidationError) as info:
+        evaluate(root, tmp_path, results, **kw)
+    lines = info.value.lines()
+    assert all("\n" not in ln for ln in lines)
+    return lines
+
+
+def split_a(root, boxes0=None, boxes1=None):
+    _, toks = root
+    return {toks[0]: boxes0 if boxes0 is not None else [good_box(toks[0])],
+            toks[1]: boxes1 if boxes1 is not None else []}
+
+
+def test_valid_file_and_empty_submission(root, tmp_path):
+    assert evaluate(root, tmp_path, split_a(root)).summary["mean_ap"] > 0
+    empty = evaluate(root, tmp_path, split_a(root, [], []))
+    assert empty.summary["mean_ap"] == 0.0 and empty.summary["nd_score"] == 0.0
+
+
+@pytest.mark.parametrize("field,value,needle", [
+    ("translation", [1.0, 2.0], "3 finite numbers"),
+    ("translation", [1.0, "2", 3.0], "3 finite numbers"),
+    ("translation", [1.0, True, 3.0], "3 finite numbers"),
+    ("translation", [1.0, math.inf, 3.0], "3 finite numbers"),
+    ("translation", [1.0, math.nan, 3.0], "3 finite numbers"),
+    ("translation", "1,2,3", "3 finite numbers"),
+    ("size", [2.0, 0.0, 1.0], "> 0"),
+    ("size", [2.0, -1.0, 1.0], "> 0"),
+    ("size", [2.0, math.nan, 1.0], "3 finite numbers"),
+    ("rotation", [1.0, 0.0, 0.0], "4 finite numbers"),
+    ("rotation", [0.0, 0.0, 0.0, 0.0], "non-zero quaternion"),
+    ("rotation", [math.nan, 0.0, 0.0, 1.0], "4 finite numbers"),
+    ("velocity", [0.0, 0.0, 0.0], "2 numbers"),
+    ("velocity", [math.inf, 0.0], "finite or NaN"),
+    ("velocity", None, "2 numbers"),
+    ("detection_name", "vehicle.car", "one of car"),
+    ("detection_name", 3, "one of car"),
+    ("attribute_name", "moving", "'' or one of"),
+    ("attribute_name", None, "'' or one of"),
+    ("detection_score", -0.1, "finite number >= 0"),
+    ("detection_score", math.nan, "finite number >= 0"),
+    ("detection_score", "0.5", "finite number >= 0"),
+    ("detection_score", False, "finite number >= 0"),
+    ("num_pts", 1.5, "an integer"),
+    ("num_pts", "3", "an integer"),
+    ("ego_translation", [0.0, 1.0], "3 finite numbers"),
+])
+def test_each_field_rule(root, tmp_path, field, value, needle):
+    tok = root[1][0]
+    lines = violations(root, tmp_path, split_a(root, [good_box(tok), good_box(tok, **{field: value})]))
+    assert len(lines) == 1
+    assert f"sample {tok} box 1" in lines[0] and f"field '{field}'" in lines[0] and needle in lines[0]
+
+
+@pytest.mark.parametrize("field", ["sample_token", "translation", "size", "rotation", "velocity",
+                                   "detection_name", "attribute_name", "detection_score"])
+def test_missing_required_field(root, tmp_path, field):
+    tok = root[1][0]
+    b = good_box(tok)
+    del b[field]
+    (line,) = violations(root, tmp_path, split_a(root, [b]))
+    assert line.endswith(f"sample {tok} box 0: field '{field}' missing")
+
+
+def test_optional_fields_and_nan_velocity_are_valid(root, tmp_path):
+    tok = root[1][0]
+    boxes = [good_box(tok, velocity=[math.nan, math.nan], num_pts=3, ego_translation=[1.0, 2.0, 3.0]),
+             good_box(tok, attribute_name="", num_pts=2.0, extra_key="ignored")]
+    r = evaluate(root, tmp_path, split_a(root, boxes))  # NaN literals: the stdlib fallback parses them
+    assert r.n_pred["car"] == 2
+
+
+def test_orjson_and_stdlib_agree(root, tmp_path, monkeypatch):
+    tok = root[1][0]
+    boxes = [good_box(tok, detection_score=0.7), good_box(tok, translation=[10.4, 0.0, 1.0], detection_score=0.6)]
+    a = evaluate(root, tmp_path, split_a(root, boxes)).summary
+    monkeypatch.setattr(results_mod, "_orjson", None)
+    b = evaluate(root, tmp_path, split_a(root, boxes)).summary
+    assert compare_summaries(a, b, tol=0.0) == []
+
+
+def test_sample_token_must_equal_its_key(root, tmp_path):
+    t0, t1 = root[1][0], root[1][1]
+    (line,) = violations(root, tmp_path, split_a(root, [good_box(t1)]))
+    assert f"sample {t0} box 0: field 'sample_token'" in line
+
+
+def test_box_not_an_object_and_list_not_a_list(root, tmp_path):
+    t0, t1 = root[1][0], root[1][1]
+    lines = violations(root, tmp_path, {t0: [good_box(t0), [1, 2]], t1: {"boxes": []}})
+    assert lines == [f"sample {t0} box 1: expected a JSON object, got list",
+                     f"sample {t1}: expected a list of boxes, got dict"]
+
+
+def test_too_many_boxes(root, tmp_path):
+    t0 = root[1][0]
+    lines = violations(root, tmp_path, split_a(root, [good_box(t0)] * 501))
+    assert lines == [f"sample {t0}: 501 boxes; at most 500 per sample are allowed"]
+    assert evaluate(root, tmp_path, split_a(root, [good_box(t0)] * 500)).n_pred["car"] == 500
+
+
+def test_every_violation_listed(root, tmp_path):
+    t0, t1 = root[1][0], root[1][1]
+    res = {t0: [good_box(t0, size=[0.0, 1.0, 1.0], detection_score=-1.0)], t1: [good_box(t1, detection_name="van")]}
+    lines = violations(root, tmp_path, res)
+    assert len(lines) == 3
+    assert "box 0: field 'size'" in lines[0] and "box 0: field 'detection_score'" in lines[1]
+    assert f"sample {t1} box 0: field 'detection_name'" in lines[2]
+
+
+def test_many_violations_are_capped(root, tmp_path):
+    t0 = root[1][0]
+    lines = violations(root, tmp_path, split_a(root, [good_box(t0, detection_score=-1.0)] * 80))
+    assert len(lines) == results_mod.MAX_VIOLATIONS_LISTED + 1 and "30 more violation(s)" in lines[-1]
+
+
+def test_sample_tokens(root, tmp_path):
+    toks = root[1]
+    # a split sample missing from the results
+    lines = violations(root, tmp_path, {toks[0]: []})
+    assert lines == [lines[0]] and f"sample {toks[1]} of split 'a' has no entry" in lines[0]
+    # a token the dataset does not know
+    lines = violations(root, tmp_path, {**split_a(root), "f" * 32: []})
+    assert f"sample {'f' * 32!r} is not in the sample table" in lines[0]
+    # a known sample outside the split: ignored with one warning (even with invalid boxes)
+    r = evaluate(root, tmp_path, {**split_a(root), toks[2]: [good_box(toks[2])] * 3})
+    assert len(r.warnings) == 1 and "1 sample(s) outside split 'a' ignored" in r.warnings[0]
+    assert r.n_pred["car"] == 1
+    assert len(evaluate(root, tmp_path, {**split_a(root), toks[2]: []}, split="ab").warnings) == 0
+
+
+@pytest.mark.parametrize("doc,needle", [
+    ("[1, 2]", "expected a JSON object"),
+    ('{"meta": {}}', "no field 'results'"),
+    ('{"results": {}}', "no field 'meta'"),
+    ('{"meta": {}, "results": []}', "must be an object"),
+    ('{"meta": {}, "results": {', "not valid JSON"),
+])
+def test_file_level_rules(root, tmp_path, doc, needle):
+    with pytest.raises(UserError, match=needle) as info:
+        evaluate(root, tmp_path, {}, raw=doc)
+    assert not isinstance(info.value, ResultsValidationError) or info.value.violations
+
+
+def test_missing_file(root, tmp_path):
+    with pytest.raises(UserError, match="not found"):
+        evaluate_results(tmp_path / "nope.json", root[0], V, "a")
+
+
+def test_box_violations_direct():
+    assert box_violations("t", 0, good_box("t")) == []
+    assert box_violations("t", 4, good_box("t", num_pts=0)) == []
+
+
+@pytest.mark.parametrize("velocity", [[None, 0.0], [0.0, "1"], [True, 0.0]])
+def test_null_string_bool_in_velocity(root, tmp_path, velocity):
+    tok = root[1][0]
+    (line,) = violations(root, tmp_path, split_a(root, [good_box(tok, velocity=velocity)]))
+    assert f"sample {tok} box 0: field 'velocity'" in line
+
+
+def test_byte_count_shortcut_cannot_be_fooled(root, tmp_path):
+    """The fast path skips per-number type checks only when byte counts prove there are no strays; escapes
+    in meta that could offset a stray boolean or string must not let one through."""
+    t0, t1 = root[1][0], root[1][1]
+    box = json.dumps(good_box(t0, translation=[10.0, True, 1.0]))
+    raw = '{"meta": {"note": "tr\\u0075e \\u0022"}, "results": {"%s": [%s], "%s": []}}' % (t0, box, t1)
+    (line,) = violations(root, tmp_path, {}, raw=raw)
+    assert "field 'translation'" in line
+    box = json.dumps(good_box(t0, size=[2.0, "4", 1.5]))
+    raw = '{"meta": {"a": "\\u0022"}, "results": {"%s": [%s], "%s": []}}' % (t0, box, t1)
+    (line,) = violations(root, tmp_path, {}, raw=raw)
+    assert "field 'size'" in line
+
+
+def test_extra_string_fields_are_accepted(root, tmp_path):
+    tok = root[1][0]
+    r = evaluate(root, tmp_path, split_a(root, [good_box(tok, tracking_name="car", note="true")]))
+    assert r.n_pred["car"] == 1
+
+
+def test_no_strays_byte_count():
+    t = "a" * 32
+    doc = {"meta": {"use_camera": True, "x": "say \"hi\""}, "results": {t: [good_box(t)], "b" * 32: []}}
+    flat = doc["results"][t]
+
+    def check(d, ignored=()):
+        raw = json.dumps(d).encode()
+        return results_mod._no_strays(raw, d, list(ignored), flat, sum(map(len, flat)))
+
+    assert check(doc)
+    assert check(doc, ignored=["b" * 32])
+    doc["results"][t] = flat = [good_box(t, translation=[1.0, True, 2.0])]
+    assert not check(doc)
+    doc["results"][t] = flat = [good_box(t, translation=[1.0, "2", 2.0])]
+    assert not check(doc)
