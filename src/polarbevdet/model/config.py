@@ -1,0 +1,453 @@
+"""Typed model configuration: nested dataclasses, named presets, `key=value` overrides, dict/JSON round trip.
+
+Every number of the paper preset comes from `../shared/specs/official_implementation_facts.md` §2–3 (the
+authors' `r50_704x256_24e.py`) or the paper's Implementation Details; where we deviate it says so.
+
+- `ModelConfig` holds one section per component (`image_encoder`, `image_neck`, `depth`, `grid`,
+  `view_transformer`, `bev_encoder`, `sae`, `head`, `aux2d`, `data`, `augment`).
+- `PRESETS[name]()` builds a fresh config; `get_preset(name)` does the same with a one-line error for an
+  unknown name.
+- `apply_overrides(cfg, ["depth.step=0.5", "grid.kind=cartesian"])` returns a new, validated config; the
+  value is parsed from the field's annotation (int, float, bool, str, Literal choices, tuples, `None`).
+- `config_to_dict` / `config_from_dict` (and the JSON helpers) round-trip exactly; unknown keys are errors,
+  missing keys take the dataclass default (so older checkpoints still load).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Callable, Literal, Sequence
+
+from polarbevdet.errors import UserError
+from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
+
+if typing.TYPE_CHECKING:  # pragma: no cover
+    from polarbevdet.model.frustum import DepthBins
+
+ResNetArch = Literal["resnet18", "resnet34", "resnet50", "resnet101", "tiny"]
+SAEPosition = Literal["none", "before_temporal", "before_bev_encoder", "after_bev_encoder"]
+GridKind = Literal["polar", "cartesian"]
+DepthRounding = Literal["nearest", "floor"]
+FrustumPlacement = Literal["centre", "official"]
+
+
+@dataclass
+class ImageEncoderConfig:
+    arch: ResNetArch = "resnet50"
+    pretrained: str | None = None  # local torchvision-format ImageNet checkpoint (.pth); never downloaded
+    frozen_stages: int = 0  # mmdet semantics: -1 nothing, 0 stem (conv1/bn1), k stem + layer1..k
+    norm_eval: bool = False  # keep every BatchNorm in eval mode while training (nuImages variant: True)
+    with_checkpoint: bool = False  # gradient checkpointing of the residual blocks (official with_cp=True)
+    tiny_widths: tuple[int, int, int, int] = (16, 32, 64, 128)  # arch=tiny: channels of layer1..4
+
+
+@dataclass
+class ImageNeckConfig:
+    channels_per_level: int = 128  # SECOND-FPN: 4 levels x 128 -> 512 ch at stride 16
+
+
+@dataclass
+class DepthConfig:
+    start: float = 1.0  # depth bins [start, stop) in steps of `step` (paper: 1-52 m, 0.5 -> 102 bins)
+    stop: float = 52.0
+    step: float = 0.5
+    mid_channels: int = 256
+    context_channels: int = 80  # C of the BEV features
+    num_res_blocks: int = 3
+    camera_aware: bool = True  # SE gating by the 33 camera parameters
+    loss_weight: float = 3.0
+    # LiDAR depth -> bin: "nearest" centres bin k on its frustum depth (unbiased); "floor" = official
+    target_rounding: DepthRounding = "nearest"
+
+    def bins(self) -> "DepthBins":
+        from polarbevdet.model.frustum import DepthBins
+
+        return DepthBins(start=self.start, stop=self.stop, step=self.step)
+
+    @property
+    def num_bins(self) -> int:
+        return self.bins().num_bins
+
+
+@dataclass
+class GridConfig:
+    kind: GridKind = "polar"
+    n_azimuth: int = 256  # polar columns
+    n_radius: int = 64  # polar rows
+    r_min: float = 0.0
+    r_max: float = 51.2
+    n_x: int = 128  # Cartesian columns
+    n_y: int = 128  # Cartesian rows
+    x_min: float = -51.2
+    x_max: float = 51.2
+    y_min: float = -51.2
+    y_max: float = 51.2
+    z_min: float = -10.0
+    z_max: float = 10.0
+    circular_azimuth: bool = True  # periodic padding along θ for polar maps (official code: zero padding)
+
+    def build(self) -> PolarGrid | CartesianGrid:
+        if self.kind == "polar":
+            return PolarGrid(n_azimuth=self.n_azimuth, n_radius=self.n_radius, r_min=self.r_min,
+                             r_max=self.r_max, z_min=self.z_min, z_max=self.z_max)
+        return CartesianGrid(n_x=self.n_x, n_y=self.n_y, x_min=self.x_min, x_max=self.x_max,
+                             y_min=self.y_min, y_max=self.y_max, z_min=self.z_min, z_max=self.z_max)
+
+    @property
+    def circular(self) -> bool:
+        """Whether BEV convolutions wrap along columns (only ever for the polar grid)."""
+        return self.kind == "polar" and self.circular_azimuth
+
+
+@dataclass
+class ViewTransformerConfig:
+    fast_pooling: bool = True
+    cache_plan: bool = True
+    # frustum columns at feature-cell centres ("centre") or end-aligned as the official code ("official")
+    frustum_placement: FrustumPlacement = "centre"
+
+
+@dataclass
+class BEVEncoderConfig:
+    pre_blocks: int = 2  # BasicBlocks at C channels, stride 1, before temporal fusion (official CustomResNet)
+    pre_embed: bool = True  # then two 1x1 conv + BN + ReLU (official `embed`)
+    layers: tuple[int, ...] = (2, 2, 2)  # CustomResNet: blocks per stage, each stage stride 2
+    channels: tuple[int, ...] | None = None  # per stage; None -> (C, 2C, 4C) with C the input channels
+    neck_mid_channels: int = 512  # FPN-LSS
+    out_channels: int = 256  # what the head sees, at full grid resolution
+
+
+@dataclass
+class SAEConfig:
+    position: SAEPosition = "before_bev_encoder"  # paper Tab. SAE: C (before the BEV encoder) is best
+    mid_channels: int = 128
+
+
+@dataclass
+class HeadConfig:
+    enabled: bool = True
+    share_channels: int = 64
+    head_channels: int = 64
+    heatmap_weight: float = 6.0  # Gaussian focal loss weight (official loss_cls weight)
+    reg_weight: float = 1.5  # L1 weight of each regression group
+    velocity_weight: float = 1.0  # multiplies the velocity group (official single-frame phase: 0.2)
+    min_radius: int = 2
+    gaussian_overlap: float = 0.1
+    score_threshold: float = 0.1
+    top_k: int = 500
+    nms_iou: float = 0.2
+    weight: float = 1.0  # multiplies every head loss term in `BEVDetector.loss`
+
+
+@dataclass
+class Aux2DConfig:
+    enabled: bool = True  # training-only 2D branch on the stride-16 image features
+    mid_channels: int = 256
+    cls_weight: float = 2.0  # quality focal loss
+    l1_weight: float = 5.0
+    giou_weight: float = 2.0
+    center_weight: float = 10.0
+    heatmap_weight: float = 1.0
+    weight: float = 1.0  # multiplies every aux loss term in `BEVDetector.loss`
+
+
+@dataclass
+class DataConfig:
+    image_size: tuple[int, int] = (256, 704)  # (H, W) of the network input (augmented image)
+    mean: tuple[float, float, float] = (123.675, 116.28, 103.53)  # RGB, 0-255 scale
+    std: tuple[float, float, float] = (58.395, 57.12, 57.375)
+    align_camera_center: bool = True  # BEV origin at the mean xy of the six camera positions (facts §9.1)
+    filter_empty_gt: bool = True  # drop GT boxes with 0 LiDAR + radar points (as the authors' infos)
+    gt_xy_range: tuple[float, float, float, float] = (-51.2, -51.2, 51.2, 51.2)  # x0, y0, x1, y1 in BEV
+    depth_stride: int = 16  # LiDAR depth target cell = image-neck feature cell
+
+
+@dataclass
+class AugmentConfig:
+    # image (train); resize = W_in / W_src + U(resize_jitter); test: W_in / W_src + test_resize_jitter
+    image_aug: bool = True
+    resize_jitter: tuple[float, float] = (-0.06, 0.11)
+    bottom_crop_frac: tuple[float, float] = (0.0, 0.0)  # fraction of the resized height cut off the bottom
+    flip_prob: float = 0.5
+    rot_deg: tuple[float, float] = (-5.4, 5.4)
+    test_resize_jitter: float = 0.0
+    # BEV (BDA, train only)
+    bda: bool = True
+    bda_rot_deg: tuple[float, float] = (-22.5, 22.5)
+    bda_scale: tuple[float, float] = (0.95, 1.05)
+    bda_flip_dx_prob: float = 0.5
+    bda_flip_dy_prob: float = 0.5
+
+
+@dataclass
+class ModelConfig:
+    name: str = "custom"
+    image_encoder: ImageEncoderConfig = field(default_factory=ImageEncoderConfig)
+    image_neck: ImageNeckConfig = field(default_factory=ImageNeckConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+    view_transformer: ViewTransformerConfig = field(default_factory=ViewTransformerConfig)
+    bev_encoder: BEVEncoderConfig = field(default_factory=BEVEncoderConfig)
+    sae: SAEConfig = field(default_factory=SAEConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+    aux2d: Aux2DConfig = field(default_factory=Aux2DConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+    @property
+    def feature_size(self) -> tuple[int, int]:
+        """(Hf, Wf) of the stride-16 image features."""
+        h, w = self.data.image_size
+        return (h // 16, w // 16)
+
+
+# ----------------------------------------------------------------------------------------------- presets
+def paper_r50_polar() -> ModelConfig:
+    """The authors' R50 256x704 model (facts §2), without temporal fusion (a later issue)."""
+    cfg = ModelConfig(name="paper-r50-polar")
+    cfg.image_encoder.with_checkpoint = True
+    return cfg
+
+
+def paper_r50_cartesian() -> ModelConfig:
+    """The same model on the LSS Cartesian grid (128 x 128 over ±51.2 m), Cartesian head."""
+    cfg = paper_r50_polar()
+    cfg.name = "paper-r50-cartesian"
+    cfg.grid.kind = "cartesian"
+    return cfg
+
+
+def tiny_polar() -> ModelConfig:
+    """A model that trains on 2 CPU cores: 128x352 input, tiny ResNet, 26 depth bins, 64x16 polar grid."""
+    cfg = ModelConfig(name="tiny-polar")
+    cfg.data.image_size = (128, 352)
+    cfg.image_encoder = ImageEncoderConfig(arch="tiny", frozen_stages=-1)
+    cfg.image_neck.channels_per_level = 32
+    cfg.depth = DepthConfig(start=1.0, stop=52.0, step=2.0, mid_channels=64, context_channels=32,
+                            num_res_blocks=1)
+    cfg.grid = GridConfig(kind="polar", n_azimuth=64, n_radius=16, n_x=32, n_y=32)
+    cfg.bev_encoder = BEVEncoderConfig(pre_blocks=1, layers=(1, 1, 1), neck_mid_channels=64, out_channels=64)
+    cfg.sae.mid_channels = 16
+    cfg.head.share_channels = 32
+    cfg.head.head_channels = 32
+    cfg.aux2d.mid_channels = 64
+    return cfg
+
+
+def tiny_cartesian() -> ModelConfig:
+    cfg = tiny_polar()
+    cfg.name = "tiny-cartesian"
+    cfg.grid.kind = "cartesian"
+    return cfg
+
+
+PRESETS: dict[str, Callable[[], ModelConfig]] = {
+    "paper-r50-polar": paper_r50_polar,
+    "paper-r50-cartesian": paper_r50_cartesian,
+    "tiny-polar": tiny_polar,
+    "tiny-cartesian": tiny_cartesian,
+}
+
+
+def get_preset(name: str) -> ModelConfig:
+    if name not in PRESETS:
+        raise UserError(f"unknown model preset '{name}'; expected one of: {', '.join(PRESETS)}")
+    return validate_config(PRESETS[name]())
+
+
+# ------------------------------------------------------------------------------------------ validation
+def validate_config(cfg: ModelConfig) -> ModelConfig:
+    """Check cross-field constraints; raise a one-line UserError naming the field. Returns cfg."""
+    h, w = cfg.data.image_size
+    if h <= 0 or w <= 0 or h % 32 or w % 32:
+        raise UserError(f"data.image_size={h},{w}: both sides must be positive multiples of 32 "
+                        "(the encoder has stride 32)")
+    d = cfg.depth
+    if not (0 < d.start < d.stop) or d.step <= 0:
+        raise UserError(f"depth: need 0 < start < stop and step > 0, got start={d.start} stop={d.stop} step={d.step}")
+    g = cfg.grid
+    if g.kind == "polar" and (g.n_azimuth <= 0 or g.n_radius <= 0 or not 0 <= g.r_min < g.r_max):
+        raise UserError(f"grid: invalid polar grid n_azimuth={g.n_azimuth} n_radius={g.n_radius} "
+                        f"r=[{g.r_min}, {g.r_max})")
+    if g.kind == "cartesian" and (g.n_x <= 0 or g.n_y <= 0 or g.x_min >= g.x_max or g.y_min >= g.y_max):
+        raise UserError("grid: invalid Cartesian grid extents or sizes")
+    if g.z_min >= g.z_max:
+        raise UserError(f"grid: z_min={g.z_min} must be below z_max={g.z_max}")
+    rows, cols = (g.n_radius, g.n_azimuth) if g.kind == "polar" else (g.n_y, g.n_x)
+    levels = len(cfg.bev_encoder.layers)
+    if levels < 1:
+        raise UserError("bev_encoder.layers: need at least one stage")
+    if cfg.bev_encoder.channels is not None and len(cfg.bev_encoder.channels) != levels:
+        raise UserError(f"bev_encoder.channels: {len(cfg.bev_encoder.channels)} values for {levels} stages")
+    div = 2**levels
+    if rows % div or cols % div:
+        raise UserError(f"grid: {rows}x{cols} cells must be divisible by {div} (2^{levels} BEV encoder stages)")
+    if cfg.image_encoder.frozen_stages < -1 or cfg.image_encoder.frozen_stages > 4:
+        raise UserError(f"image_encoder.frozen_stages={cfg.image_encoder.frozen_stages}: expected -1..4")
+    if cfg.data.depth_stride != 16:
+        raise UserError(f"data.depth_stride={cfg.data.depth_stride}: the image neck works at stride 16")
+    for name in ("resize_jitter", "rot_deg", "bda_rot_deg", "bda_scale", "bottom_crop_frac"):
+        lo, hi = getattr(cfg.augment, name)
+        if lo > hi:
+            raise UserError(f"augment.{name}=({lo}, {hi}): lower bound above upper bound")
+    for name in ("flip_prob", "bda_flip_dx_prob", "bda_flip_dy_prob"):
+        p = getattr(cfg.augment, name)
+        if not 0.0 <= p <= 1.0:
+            raise UserError(f"augment.{name}={p}: expected a probability in [0, 1]")
+    return cfg
+
+
+# ----------------------------------------------------------------------------------- value parsing
+def _parse_scalar(tp: Any, text: str, key: str) -> Any:
+    text = text.strip()
+    if tp is bool:
+        low = text.lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise UserError(f"{key}={text}: expected a boolean (true/false)")
+    if tp is int:
+        try:
+            return int(text)
+        except ValueError:
+            raise UserError(f"{key}={text}: expected an integer") from None
+    if tp is float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise UserError(f"{key}={text}: expected a number") from None
+        if not math.isfinite(value):
+            raise UserError(f"{key}={text}: expected a finite number")
+        return value
+    if tp is str:
+        return text
+    raise UserError(f"{key}: cannot parse a value of type {tp}")  # pragma: no cover - config author error
+
+
+def _parse_value(tp: Any, value: Any, key: str) -> Any:
+    """Convert `value` (a string from the command line or a JSON value) to the annotated type `tp`."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if type(None) in args and (value is None or (isinstance(value, str) and value.strip().lower() in ("none", "null", ""))):
+            return None
+        rest = [a for a in args if a is not type(None)]
+        if len(rest) == 1:
+            return _parse_value(rest[0], value, key)
+        raise UserError(f"{key}: unsupported union type")  # pragma: no cover
+    if origin is Literal:
+        text = str(value).strip()
+        if text not in args:
+            raise UserError(f"{key}={text}: expected one of {', '.join(map(str, args))}")
+        return text
+    if origin is tuple:
+        if isinstance(value, str):
+            items = [s for s in value.strip().strip("()[]").split(",") if s.strip()]
+        elif isinstance(value, (list, tuple)):
+            items = list(value)
+        else:
+            raise UserError(f"{key}={value}: expected a comma-separated list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            elem_types = [args[0]] * len(items)
+        else:
+            if len(items) != len(args):
+                raise UserError(f"{key}={value}: expected {len(args)} comma-separated values, got {len(items)}")
+            elem_types = list(args)
+        return tuple(_parse_value(t, v, key) for t, v in zip(elem_types, items))
+    if isinstance(value, str):
+        return _parse_scalar(tp, value, key)
+    # JSON value
+    if tp is bool and isinstance(value, bool):
+        return value
+    if tp is int and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if tp is str and isinstance(value, str):
+        return value
+    raise UserError(f"{key}={value!r}: expected a value of type {getattr(tp, '__name__', tp)}")
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+# --------------------------------------------------------------------------------------- overrides
+def apply_overrides(cfg: ModelConfig, overrides: Sequence[str]) -> ModelConfig:
+    """Return a validated copy of `cfg` with `section.field=value` overrides applied in order."""
+    cfg = config_from_dict(config_to_dict(cfg))  # deep copy
+    for item in overrides:
+        if "=" not in item:
+            raise UserError(f"override '{item}': expected key=value, e.g. depth.step=0.5")
+        key, text = item.split("=", 1)
+        key = key.strip()
+        parts = key.split(".")
+        obj: Any = cfg
+        for i, part in enumerate(parts):
+            if not dataclasses.is_dataclass(obj) or part not in {f.name for f in dataclasses.fields(obj)}:
+                where = ".".join(parts[:i]) or "the model config"
+                options = ", ".join(f.name for f in dataclasses.fields(obj)) if dataclasses.is_dataclass(obj) else ""
+                raise UserError(f"override '{key}': unknown key '{part}' in {where} (known: {options})")
+            if i < len(parts) - 1:
+                obj = getattr(obj, part)
+        last = parts[-1]
+        if dataclasses.is_dataclass(getattr(obj, last)):
+            raise UserError(f"override '{key}': is a section; name one of its fields, e.g. {key}.<field>")
+        setattr(obj, last, _parse_value(_field_types(type(obj))[last], text, key))
+    return validate_config(cfg)
+
+
+# -------------------------------------------------------------------------------------- dict / JSON
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """Nested plain dict (tuples as lists): JSON-serialisable."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = config_to_dict(v)
+        elif isinstance(v, tuple):
+            out[f.name] = list(v)
+        else:
+            out[f.name] = v
+    return out
+
+
+def _from_dict(cls: type, data: Any, prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise UserError(f"config {prefix or 'root'}: expected an object, got {type(data).__name__}")
+    hints = _field_types(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise UserError(f"config {prefix or 'root'}: unknown key '{unknown[0]}' (known: {', '.join(sorted(names))})")
+    kwargs = {}
+    for name, value in data.items():
+        tp = hints[name]
+        key = f"{prefix}.{name}" if prefix else name
+        if dataclasses.is_dataclass(tp):
+            kwargs[name] = _from_dict(tp, value, key)
+        else:
+            kwargs[name] = _parse_value(tp, value, key)
+    return cls(**kwargs)
+
+
+def config_from_dict(data: dict[str, Any]) -> ModelConfig:
+    return _from_dict(ModelConfig, data, "")
+
+
+def config_to_json(cfg: ModelConfig) -> str:
+    return json.dumps(config_to_dict(cfg), indent=2)
+
+
+def config_from_json(text: str) -> ModelConfig:
+    try:
+        data = json.loads(text)
+    except ValueError as exc:
+        raise UserError(f"model config: not valid JSON ({exc})") from None
+    return validate_config(config_from_dict(data))

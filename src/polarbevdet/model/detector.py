@@ -1,0 +1,192 @@
+"""`BEVDetector`: the whole single-frame model, polar or Cartesian, and `build_model(cfg)`.
+
+Data flow (shapes for the paper preset, B samples x N = 6 cameras):
+    images (B, N, 3, 256, 704)
+    -> image encoder (ResNet) -> 4 levels -> SECOND-FPN neck  image_features (B, N, 512, 16, 44)
+    -> depth net  depth_logits (B, N, D=102, 16, 44) -> softmax over D = depth_probs; context (B, N, 80, 16, 44)
+    -> view transformer (lift, bin, sum-splat onto the grid)  (B, 80, rows, cols)  polar: 64 x 256
+    -> BEV pre-processing (BasicBlocks + embed)  [SAE "before_temporal"]
+    -> temporal fusion (optional module, a later issue)  [SAE "before_bev_encoder", default]
+    -> BEV encoder (CustomResNet + FPN-LSS)  bev (B, 256, rows, cols)  [SAE "after_bev_encoder"]
+    -> detection head (CenterHead) -> head_out dict; 2D auxiliary head on image_features (training only).
+
+`loss(batch, out)` returns the weighted terms: `loss_depth` (depth.loss_weight x BCE on LiDAR cells), the
+head's terms x head.weight and the auxiliary head's terms x aux2d.weight; the training objective is their
+sum. `predict(batch)` decodes the head (boxes in the BEV frame; `batch.ego_T_bev` maps them back to ego).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from polarbevdet.data.batch import Batch
+from polarbevdet.model.depth_net import depth_loss
+from polarbevdet.model.sae import SAE_POSITIONS
+
+
+@dataclass
+class DetectorOutput:
+    image_features: torch.Tensor  # B, N, C_img, Hf, Wf
+    depth_logits: torch.Tensor  # B, N, D, Hf, Wf
+    depth_probs: torch.Tensor  # B, N, D, Hf, Wf  softmax over D
+    context: torch.Tensor  # B, N, C, Hf, Wf
+    bev: torch.Tensor  # B, C_bev, rows, cols  what the head sees
+    head_out: dict[str, torch.Tensor] | None = None
+    aux_out: dict[str, torch.Tensor] | None = None
+
+
+class BEVDetector(nn.Module):
+    def __init__(
+        self,
+        *,
+        image_encoder: nn.Module,
+        image_neck: nn.Module,
+        depth_net: nn.Module,
+        view_transformer: nn.Module,
+        sae: nn.Module | None = None,
+        sae_position: str = "before_bev_encoder",
+        bev_encoder: nn.Module,
+        bev_preprocess: nn.Module | None = None,
+        temporal: nn.Module | None = None,
+        head: nn.Module | None = None,
+        aux_head: nn.Module | None = None,
+        depth_loss_weight: float = 3.0,
+        depth_rounding: str = "nearest",
+        head_weight: float = 1.0,
+        aux_weight: float = 1.0,
+    ) -> None:
+        """Submodules are built by the caller (`build_model`). `temporal`, if given, is called as
+        `temporal(bev (B, C, rows, cols), batch) -> (B, C', rows, cols)` between the BEV pre-processing and the
+        BEV encoder. `sae_position` is one of `SAE_POSITIONS`; with `sae=None` it must be "none" (or is ignored
+        when "none")."""
+        super().__init__()
+        if sae_position not in SAE_POSITIONS:
+            raise ValueError(f"sae_position '{sae_position}': expected one of {', '.join(SAE_POSITIONS)}")
+        if (sae is None) != (sae_position == "none"):
+            raise ValueError(f"sae_position '{sae_position}' needs an SAE module exactly when it is not 'none'")
+        self.image_encoder = image_encoder
+        self.image_neck = image_neck
+        self.depth_net = depth_net
+        self.view_transformer = view_transformer
+        self.bev_preprocess = bev_preprocess if bev_preprocess is not None else nn.Identity()
+        self.temporal = temporal
+        self.sae = sae
+        self.sae_position = sae_position
+        self.bev_encoder = bev_encoder
+        self.head = head
+        self.aux_head = aux_head
+        self.depth_loss_weight = float(depth_loss_weight)
+        self.depth_rounding = depth_rounding
+        self.head_weight = float(head_weight)
+        self.aux_weight = float(aux_weight)
+
+    # ------------------------------------------------------------------------------------------ forward
+    def extract_image_features(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3, H, W) -> (B, N, C_img, H/16, W/16)."""
+        b, n = images.shape[:2]
+        levels = self.image_encoder(images.flatten(0, 1))  # 4 x (B·N, c_i, H/s_i, W/s_i)
+        feats = self.image_neck(levels)  # B·N, C_img, Hf, Wf
+        return feats.reshape(b, n, *feats.shape[1:])
+
+    def _sae(self, x: torch.Tensor, position: str) -> torch.Tensor:
+        return self.sae(x) if self.sae is not None and self.sae_position == position else x
+
+    def forward(self, batch: Batch) -> DetectorOutput:
+        geometry = batch.geometry
+        image_features = self.extract_image_features(batch.images)  # B, N, C_img, Hf, Wf
+        depth_logits, context = self.depth_net(image_features, geometry)  # B, N, D, Hf, Wf / B, N, C, Hf, Wf
+        depth_probs = depth_logits.softmax(dim=2)  # B, N, D, Hf, Wf
+        bev = self.view_transformer(depth_probs, context, geometry)  # B, C, rows, cols
+        bev = self.bev_preprocess(bev)
+        bev = self._sae(bev, "before_temporal")
+        if self.temporal is not None:
+            bev = self.temporal(bev, batch)
+        bev = self._sae(bev, "before_bev_encoder")
+        bev = self.bev_encoder(bev)  # B, C_bev, rows, cols
+        bev = self._sae(bev, "after_bev_encoder")
+        head_out = self.head(bev) if self.head is not None else None
+        aux_out = self.aux_head(image_features) if self.aux_head is not None and self.training else None
+        return DetectorOutput(image_features=image_features, depth_logits=depth_logits, depth_probs=depth_probs,
+                              context=context, bev=bev, head_out=head_out, aux_out=aux_out)
+
+    # --------------------------------------------------------------------------------------------- loss
+    def loss(self, batch: Batch, out: DetectorOutput) -> dict[str, torch.Tensor]:
+        """Weighted loss terms (sum them for the objective)."""
+        losses: dict[str, torch.Tensor] = {}
+        if batch.depth_target is not None and self.depth_loss_weight > 0:
+            target = batch.depth_target.to(out.depth_probs.device)
+            losses["loss_depth"] = self.depth_loss_weight * depth_loss(
+                out.depth_probs, target, bins=self.view_transformer.depth_bins, rounding=self.depth_rounding)
+        if self.head is not None and out.head_out is not None and self.head_weight > 0:
+            for k, v in self.head.loss(out.head_out, batch.gt_boxes, batch.gt_labels).items():
+                losses[k] = self.head_weight * v
+        if self.aux_head is not None and out.aux_out is not None and self.aux_weight > 0:
+            image_size = tuple(batch.images.shape[-2:])
+            for k, v in self.aux_head.loss(out.aux_out, batch.gt_boxes, batch.gt_labels, batch.geometry,
+                                           image_size).items():
+                losses[k] = self.aux_weight * v
+        return losses
+
+    @torch.no_grad()
+    def predict(self, batch: Batch, **decode_kwargs: Any) -> list:
+        """Decoded detections per sample (the head's `Detections`: boxes (K, 9) in the BEV frame)."""
+        if self.head is None:
+            raise RuntimeError("this detector has no detection head")
+        out = self.forward(batch)
+        return self.head.decode(out.head_out, **decode_kwargs)
+
+
+def build_model(cfg) -> BEVDetector:
+    """Build the detector described by a `ModelConfig` (validated first)."""
+    from polarbevdet.model.bev_encoder import build_bev_encoder, build_bev_preprocess
+    from polarbevdet.model.config import validate_config
+    from polarbevdet.model.depth_net import build_depth_net
+    from polarbevdet.model.image_encoder import build_image_encoder
+    from polarbevdet.model.image_neck import build_image_neck
+    from polarbevdet.model.sae import SpatialAttention
+    from polarbevdet.model.view_transformer import ViewTransformer
+
+    cfg = validate_config(cfg)
+    encoder = build_image_encoder(cfg.image_encoder)
+    neck = build_image_neck(cfg.image_neck, in_channels=encoder.out_channels, in_strides=encoder.out_strides)
+    depth_net = build_depth_net(cfg.depth, in_channels=neck.out_channels)
+    grid = cfg.grid.build()
+    circular = cfg.grid.circular
+    vt = ViewTransformer(grid=grid, depth_bins=cfg.depth.bins(), image_size=tuple(cfg.data.image_size),
+                         feature_size=cfg.feature_size, fast_pooling=cfg.view_transformer.fast_pooling,
+                         cache_plan=cfg.view_transformer.cache_plan,
+                         frustum_placement=cfg.view_transformer.frustum_placement)
+    c = cfg.depth.context_channels
+    pre = build_bev_preprocess(cfg.bev_encoder, channels=c, circular_azimuth=circular)
+    bev_encoder = build_bev_encoder(cfg.bev_encoder, in_channels=c, circular_azimuth=circular)
+    sae = None
+    if cfg.sae.position != "none":
+        sae_channels = bev_encoder.out_channels if cfg.sae.position == "after_bev_encoder" else c
+        sae = SpatialAttention(channels=sae_channels, mid_channels=cfg.sae.mid_channels, circular_azimuth=circular)
+    head = None
+    if cfg.head.enabled:
+        from polarbevdet.model.heads.center_head import CenterHead
+
+        h = cfg.head
+        head = CenterHead(in_channels=bev_encoder.out_channels, grid=grid, share_channels=h.share_channels,
+                          head_channels=h.head_channels, circular_azimuth=circular, heatmap_weight=h.heatmap_weight,
+                          reg_weight=h.reg_weight, velocity_weight=h.velocity_weight, min_radius=h.min_radius,
+                          gaussian_overlap=h.gaussian_overlap, score_threshold=h.score_threshold, top_k=h.top_k,
+                          nms_iou=h.nms_iou)
+    aux = None
+    if cfg.aux2d.enabled:
+        from polarbevdet.model.heads.aux2d import Aux2DHead
+
+        a = cfg.aux2d
+        aux = Aux2DHead(in_channels=neck.out_channels, stride=neck.out_stride, mid_channels=a.mid_channels,
+                        cls_weight=a.cls_weight, l1_weight=a.l1_weight, giou_weight=a.giou_weight,
+                        center_weight=a.center_weight, heatmap_weight=a.heatmap_weight)
+    return BEVDetector(image_encoder=encoder, image_neck=neck, depth_net=depth_net, view_transformer=vt,
+                       sae=sae, sae_position=cfg.sae.position, bev_encoder=bev_encoder, bev_preprocess=pre,
+                       head=head, aux_head=aux, depth_loss_weight=cfg.depth.loss_weight,
+                       depth_rounding=cfg.depth.target_rounding, head_weight=cfg.head.weight,
+                       aux_weight=cfg.aux2d.weight if cfg.aux2d.enabled else 0.0)

@@ -1,0 +1,140 @@
+"""2D targets of the auxiliary head: 3D GT boxes (BEV frame) projected into every augmented camera image.
+
+Geometry (docs/conventions.md, `CameraGeometry`): a BEV point goes to the camera with `cam_T_bev =
+bev_T_cam⁻¹`, to original-image pixels with `pix_T_cam`, to augmented-image pixels with `post_T_img`.
+Pixel convention (as `polarbevdet.model.frustum`): integer coordinates are pixel centres, so an H × W image
+spans [−½, W − ½) × [−½, H − ½).
+
+Per box and camera (vectorised over both):
+- the 12 edges of the cuboid are clipped to the half-space z_cam ≥ `near` (0.1 m) before projection, so a
+  box that is partly behind the camera projects to the image of its visible part (projecting corners with
+  z ≤ 0 would flip them through the optical centre);
+- 2D box = bounds of the projected (clipped) vertices, clipped to the image [−½, W − ½] × [−½, H − ½];
+- centre = projection of the 3D box centre; `center_valid` tells whether it lies inside the image;
+- dropped: boxes whose centre is behind the camera (z_cam < near), with nothing in front of it, or whose
+  clipped 2D box is smaller than `min_size` px (2, as the authors' `LoadAnnotations2D(min_size=2)`) in
+  width or height;
+- optional occlusion filter (`min_visible`, off by default): boxes painted near to far on a coarse raster
+  (`occlusion_stride` px); a box whose still-unpainted fraction is below `min_visible` is dropped. The
+  authors run a depth-ordered painter's test too (facts §6); their threshold is not documented.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from polarbevdet.model.heads.heatmap import bev_corners
+
+# the 12 cuboid edges over the 8 corners: bottom 0-3, top 4-7 (same order as `box_corners`)
+_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
+
+
+@dataclass
+class ImageTargets:
+    """2D targets of one camera image; m = boxes kept for this image."""
+
+    boxes: Tensor  # m, 4  x0, y0, x1, y1 in augmented-image pixels
+    centers: Tensor  # m, 2  projected 3D centre (u, v) in pixels
+    center_valid: Tensor  # m bool  centre inside the image
+    labels: Tensor  # m int64
+    depth: Tensor  # m  centre depth along the optical axis (m)
+    index: Tensor  # m int64  index into the sample's GT boxes
+
+    def __len__(self) -> int:
+        return int(self.labels.shape[0])
+
+
+def cuboid_corners(boxes: Tensor) -> Tensor:
+    """(M, ≥7) boxes x, y, z, l, w, h, yaw -> (M, 8, 3) corners: bottom face then top face (as `box_corners`)."""
+    xy = bev_corners(boxes)  # M, 4, 2
+    z0 = (boxes[:, 2] - boxes[:, 5] / 2)[:, None, None].expand(-1, 4, 1)
+    z1 = (boxes[:, 2] + boxes[:, 5] / 2)[:, None, None].expand(-1, 4, 1)
+    return torch.cat([torch.cat([xy, z0], -1), torch.cat([xy, z1], -1)], dim=1)
+
+
+def _apply(m: Tensor, p: Tensor) -> Tensor:
+    """Homogeneous map: m (N, k+1, k+1) on points p (N, ..., k) -> (N, ..., k) (no perspective divide)."""
+    k = p.shape[-1]
+    shape = p.shape
+    flat = p.reshape(shape[0], -1, k)
+    out = flat @ m[:, :k, :k].transpose(1, 2) + m[:, None, :k, k]
+    return out.reshape(shape)
+
+
+def _pixels(pix_T_cam: Tensor, post_T_img: Tensor, p_cam: Tensor) -> Tensor:
+    """Camera points (N, ..., 3) with z > 0 -> augmented-image pixels (N, ..., 2)."""
+    shape = p_cam.shape
+    flat = p_cam.reshape(shape[0], -1, 3)
+    uvw = flat @ pix_T_cam.transpose(1, 2)  # N, P, 3
+    uv1 = torch.cat([uvw[..., :2] / uvw[..., 2:3], torch.ones_like(uvw[..., :1])], dim=-1)
+    aug = uv1 @ post_T_img.transpose(1, 2)  # affine: third coordinate stays 1
+    return (aug[..., :2] / aug[..., 2:3]).reshape(shape[:-1] + (2,))
+
+
+def project_boxes(boxes: Tensor, labels: Tensor, *, bev_T_cam: Tensor, pix_T_cam: Tensor, post_T_img: Tensor,
+                  image_size: tuple[int, int], min_size: float = 2.0, near: float = 0.1,
+                  min_visible: float = 0.0, occlusion_stride: int = 8) -> list[ImageTargets]:
+    """One sample's GT boxes (M, 9) in BEV and cameras (N, ...) -> N ImageTargets (module docstring)."""
+    h, w = image_size
+    n_cam, m = bev_T_cam.shape[0], boxes.shape[0]
+    dtype = torch.float64  # geometry in float64 (it is tiny): no rounding at 1600 px
+    boxes = boxes.to(dtype)
+    cam_T_bev = torch.linalg.inv(bev_T_cam.to(dtype))  # N, 4, 4
+    k, post = pix_T_cam.to(dtype), post_T_img.to(dtype)
+    corners = cuboid_corners(boxes)  # M, 8, 3
+    c_cam = _apply(cam_T_bev, corners[None].expand(n_cam, m, 8, 3))  # N, M, 8, 3
+    centre_cam = _apply(cam_T_bev, boxes[None, :, :3].expand(n_cam, m, 3))  # N, M, 3
+    e0 = torch.as_tensor([e[0] for e in _EDGES], device=boxes.device)
+    e1 = torch.as_tensor([e[1] for e in _EDGES], device=boxes.device)
+    p0, p1 = c_cam[:, :, e0], c_cam[:, :, e1]  # N, M, 12, 3
+    z0, z1 = p0[..., 2:3], p1[..., 2:3]
+    t = ((near - z0) / torch.where((z1 - z0).abs() > 1e-12, z1 - z0, torch.ones_like(z0))).clamp(0, 1)
+    cut = p0 + t * (p1 - p0)  # the edge's crossing of z = near (where it crosses)
+    q0 = torch.where(z0 >= near, p0, cut)
+    q1 = torch.where(z1 >= near, p1, cut)
+    vis = ((z0 >= near) | (z1 >= near))[..., 0]  # N, M, 12  edge has a part in front
+    pts = torch.stack([q0, q1], dim=3).reshape(n_cam, m, 24, 3)
+    ok = vis[..., None].expand(n_cam, m, 12, 2).reshape(n_cam, m, 24)
+    pts = torch.where(ok[..., None], pts, pts.new_tensor([0.0, 0.0, 1.0]).expand_as(pts))  # dummy, masked below
+    uv = _pixels(k, post, pts)  # N, M, 24, 2
+    big = torch.finfo(dtype).max
+    lo = torch.where(ok[..., None], uv, torch.full_like(uv, big)).amin(dim=2)  # N, M, 2
+    hi = torch.where(ok[..., None], uv, torch.full_like(uv, -big)).amax(dim=2)
+    x0, y0 = lo[..., 0].clamp(-0.5, w - 0.5), lo[..., 1].clamp(-0.5, h - 0.5)
+    x1, y1 = hi[..., 0].clamp(-0.5, w - 0.5), hi[..., 1].clamp(-0.5, h - 0.5)
+    front = centre_cam[..., 2] >= near  # N, M
+    safe_c = torch.where(front[..., None], centre_cam, centre_cam.new_tensor([0.0, 0.0, 1.0]))
+    centre_uv = _pixels(k, post, safe_c)  # N, M, 2
+    keep = front & ok.any(dim=2) & (x1 - x0 >= min_size) & (y1 - y0 >= min_size)
+    box2d = torch.stack([x0, y0, x1, y1], dim=-1)  # N, M, 4
+    cu, cv = centre_uv[..., 0], centre_uv[..., 1]
+    inside = (cu >= -0.5) & (cu < w - 0.5) & (cv >= -0.5) & (cv < h - 0.5)
+    out = []
+    for n in range(n_cam):
+        idx = torch.nonzero(keep[n]).squeeze(1)
+        if min_visible > 0 and idx.numel():
+            idx = _drop_occluded(idx, box2d[n], centre_cam[n, :, 2], (h, w), min_visible, occlusion_stride)
+        out.append(ImageTargets(boxes=box2d[n, idx].float(), centers=centre_uv[n, idx].float(),
+                                center_valid=inside[n, idx], labels=labels[idx].long(),
+                                depth=centre_cam[n, idx, 2].float(), index=idx))
+    return out
+
+
+def _drop_occluded(idx: Tensor, box2d: Tensor, depth: Tensor, image_size: tuple[int, int], min_visible: float,
+                   stride: int) -> Tensor:
+    """Painter's test on a coarse raster: keep boxes whose unpainted fraction is ≥ min_visible."""
+    h, w = image_size
+    painted = torch.zeros((h + stride - 1) // stride, (w + stride - 1) // stride, dtype=torch.bool)
+    kept = []
+    for i in idx[torch.argsort(depth[idx])].tolist():
+        x0, y0, x1, y1 = ((box2d[i] + 0.5) / stride).tolist()
+        c0, r0 = int(x0), int(y0)
+        c1, r1 = max(int(-(-x1 // 1)), c0 + 1), max(int(-(-y1 // 1)), r0 + 1)
+        window = painted[r0:r1, c0:c1]
+        if window.numel() and (~window).float().mean().item() >= min_visible:
+            kept.append(i)
+        painted[r0:r1, c0:c1] = True
+    return torch.as_tensor(sorted(kept), dtype=torch.long, device=idx.device)
