@@ -23,9 +23,9 @@ app = typer.Typer(
 
 
 def _register_commands() -> None:
-    from polarbevdet_cli import prepare_data
+    from polarbevdet_cli import evaluate, prepare_data
 
-    for module in (prepare_data,):
+    for module in (prepare_data, evaluate):
         module.register(app)
 
 

@@ -11,10 +11,12 @@ standard library on the 1 GB of trainval tables) and `json` otherwise.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import os
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable, Iterator
 
 from polarbevdet.data.classes import TABLE_NAMES
 from polarbevdet.errors import UserError
@@ -27,8 +29,37 @@ except ImportError:  # pragma: no cover - depends on the environment
 Record = dict[str, Any]
 
 
+@contextlib.contextmanager
+def gc_paused(freeze: bool = False) -> Iterator[None]:
+    """Pause the cyclic garbage collector while millions of acyclic dicts/lists are built.
+
+    Parsing the trainval tables creates ~10 M containers. With the collector on, allocation triggers
+    collections that walk all of them again and again (it more than doubles the load time, and later
+    full collections cost seconds each). With `freeze`, the objects that exist at the end are moved to
+    the permanent generation (`gc.freeze`), so later collections skip them; they are still freed by
+    reference counting as usual. Restores the collector's previous state.
+    """
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+        if freeze:
+            gc.freeze()
+    finally:
+        if was:
+            gc.enable()
+
+
 def _parse_json_file(path: Path) -> Any:
     data = path.read_bytes()
+    if len(data) < (1 << 20):
+        return _parse_json_bytes(path, data)
+    gc.collect()  # so that no garbage cycle of the caller is frozen with the table (frozen tables are skipped)
+    with gc_paused(freeze=True):
+        return _parse_json_bytes(path, data)
+
+
+def _parse_json_bytes(path: Path, data: bytes) -> Any:
     try:
         if _orjson is not None:
             try:
@@ -48,18 +79,40 @@ def read_json_file(path: str | os.PathLike, what: str = "JSON file") -> Any:
     return _parse_json_file(path)
 
 
-def safe_data_path(dataroot: str | os.PathLike, relative: str, what: str) -> Path:
-    """Resolve a file name taken from the tables; it must stay inside the dataroot.
+def check_relative_name(relative: Any, what: str | Callable[[], str], dataroot: str | os.PathLike = "") -> str:
+    """Validate a file name taken from the tables and return it normalised ('a/./b' -> 'a/b').
 
-    `what` names the record and field the name came from (for the error message).
+    The check is lexical (no file-system access, so it is cheap enough for millions of names): the name
+    must be a non-empty relative path without NUL bytes whose normalised form does not climb out of the
+    dataroot with '..'. Symbolic links that the user placed inside the dataroot (e.g. `samples/` on
+    another disk, common for the 300 GB release) are therefore followed, as they should be.
+    `what` names the record and field the name came from (for the error message), or is a function
+    that returns that name (formatted only when needed).
     """
-    root = Path(dataroot).resolve()
-    if not isinstance(relative, str) or not relative or os.path.isabs(relative):
-        raise UserError(f"{what}: file name {relative!r} must be a relative path inside the dataroot {root}")
-    candidate = (root / relative).resolve()
-    if candidate != root and root not in candidate.parents:
-        raise UserError(f"{what}: file name {relative!r} escapes the dataroot {root}")
-    return candidate
+    if (type(relative) is str and relative and relative[0] not in "./\\" and relative[-1] != "/"
+            and "/." not in relative and "//" not in relative and "\\" not in relative and "\x00" not in relative
+            and relative[1:2] != ":"):
+        return relative  # fast path (every real nuScenes name): already normal, no '.'/'..' component
+    if callable(what):
+        what = what()
+    if not isinstance(relative, str) or not relative or "\x00" in relative:
+        raise UserError(f"{what}: file name {relative!r} must be a relative path inside the dataroot {dataroot}")
+    if os.path.isabs(relative) or relative.startswith(("/", "\\")) or (len(relative) > 1 and relative[1] == ":"):
+        raise UserError(f"{what}: file name {relative!r} is absolute; expected a path inside the dataroot {dataroot}")
+    norm = os.path.normpath(relative)
+    probe = os.path.normpath(relative.replace("\\", "/")) if "\\" in relative else norm  # Windows separators
+    if probe in (".", "..") or probe.startswith("../") or norm in (".", "..") or norm.startswith("../"):
+        raise UserError(f"{what}: file name {relative!r} escapes the dataroot {dataroot}")
+    return norm
+
+
+def safe_data_path(dataroot: str | os.PathLike, relative: str, what: str) -> Path:
+    """The path of a file named by the tables; the name must stay inside the dataroot.
+
+    See `check_relative_name` for the rule (lexical: '..' may not leave the dataroot; absolute names are
+    rejected). `what` names the record and field the name came from (for the error message).
+    """
+    return Path(dataroot) / check_relative_name(relative, what, dataroot)
 
 
 class NuScenesTables:

@@ -1,0 +1,195 @@
+"""Detection dataset: `SampleRecord`s -> augmented images, exact camera geometry, BEV-frame GT, LiDAR depth.
+
+`DetectionDataset(samples, dataroot, cfg, train, seed)[i]` is a `DetectionItem`; `collate(items)` stacks
+items into a `polarbevdet.data.batch.Batch`. Per sample (docs/conventions.md for the frames):
+1. keyego_T_cam of every camera (its own ego pose at its own timestamp, then the key frame's ego);
+2. origin shift c = mean xy of the six camera positions (`data.align_camera_center`, facts §9.1) and a
+   BDA draw (train only) -> bev_T_ego = BDA · T(-c), bev_T_cam = bev_T_ego · keyego_T_cam,
+   ego_T_bev = bev_T_ego⁻¹ (BDA scales and mirrors, so this is a general inverse);
+3. per camera an image augmentation draw (train) or the test-time resize + bottom crop -> post_T_img and
+   the warped image (`polarbevdet.data.augment`), normalised with `data.mean` / `data.std` (RGB, 0-255);
+4. GT boxes (M, 9) = x, y, z, l, w, h, yaw, vx, vy: key ego -> BEV via `transform_boxes`; boxes without
+   LiDAR/radar points are dropped (`data.filter_empty_gt`, as the authors' infos), then those whose BEV
+   centre lies outside `data.gt_xy_range` (the authors' ObjectRangeFilter, after BDA). Unknown (NaN)
+   velocities stay NaN: the head treats non-finite regression targets as unknown;
+5. LiDAR depth targets (train, or `with_depth=True`): min depth per stride-16 cell of each augmented
+   image (`polarbevdet.data.depth_target`), restricted to the depth bins' range.
+
+Randomness: item i of epoch e draws from `numpy.random.default_rng((seed, e, i))`, so a run is
+reproducible regardless of worker count or order; call `set_epoch(e)` before each epoch.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from polarbevdet.data.augment import (
+    bev_T_ego_matrix,
+    camera_center,
+    image_aug_matrix,
+    sample_bda,
+    sample_image_aug,
+    transform_boxes,
+    warp_image,
+)
+from polarbevdet.data.batch import Batch, CameraGeometry
+from polarbevdet.data.classes import CAMERA_CHANNELS
+from polarbevdet.data.depth_target import depth_map, lidar_to_camera
+from polarbevdet.data.records import SampleRecord
+from polarbevdet.data.sensor_io import read_image_rgb, read_lidar_points
+from polarbevdet.errors import UserError
+
+
+@dataclass
+class DetectionItem:
+    images: torch.Tensor  # N, 3, H, W float32, normalised
+    pix_T_cam: torch.Tensor  # N, 3, 3 float64
+    post_T_img: torch.Tensor  # N, 3, 3 float64
+    bev_T_cam: torch.Tensor  # N, 4, 4 float64
+    gt_boxes: torch.Tensor  # M, 9 float32 in the BEV frame
+    gt_labels: torch.Tensor  # M int64
+    depth_target: torch.Tensor | None  # N, Hf, Wf float32 metres (0 = no point)
+    ego_T_bev: torch.Tensor  # 4, 4 float64
+    global_T_ego: torch.Tensor  # 4, 4 float64
+    sample_token: str
+    scene_token: str
+
+
+def depth_target_range(cfg) -> tuple[float, float]:
+    """Metric range covered by the depth bins under `depth.target_rounding` (points outside are dropped)."""
+    d = cfg.depth
+    n = d.num_bins
+    if d.target_rounding == "nearest":
+        return (d.start - 0.5 * d.step, d.start + (n - 0.5) * d.step)
+    return (d.start, d.start + n * d.step)
+
+
+def gt_boxes_ego(rec: SampleRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(boxes (M, 9) in the key ego frame, labels (M,), num_points (M,)) of a sample's GT."""
+    gt = rec.gt
+    boxes = np.concatenate([gt.center_ego, gt.size_lwh, gt.yaw_ego[:, None], gt.velocity_ego], axis=1)
+    return boxes.reshape(-1, 9), gt.labels.astype(np.int64), gt.num_points
+
+
+class DetectionDataset(torch.utils.data.Dataset):
+    def __init__(
+        self,
+        samples: Sequence[SampleRecord],
+        dataroot: str | os.PathLike,
+        cfg,
+        train: bool,
+        seed: int = 0,
+        *,
+        with_depth: bool | None = None,
+    ) -> None:
+        """`cfg` is a `ModelConfig`; `with_depth` defaults to `train` (LiDAR is only read for depth targets)."""
+        self.samples = list(samples)
+        self.dataroot = Path(dataroot)
+        self.cfg = cfg
+        self.train = bool(train)
+        self.seed = int(seed)
+        self.with_depth = self.train if with_depth is None else bool(with_depth)
+        self.epoch = 0
+        for rec in self.samples:
+            got = tuple(c.channel for c in rec.cameras)
+            if got != CAMERA_CHANNELS:
+                raise UserError(f"sample {rec.token}: cameras {', '.join(got) or 'none'}; the detector needs "
+                                f"all of {', '.join(CAMERA_CHANNELS)} in that order")
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def _rng(self, index: int) -> np.random.Generator | None:
+        return np.random.default_rng((self.seed, self.epoch, index)) if self.train else None
+
+    def __getitem__(self, index: int) -> DetectionItem:
+        cfg = self.cfg
+        rec = self.samples[index]
+        rng = self._rng(index)
+        out_size = tuple(cfg.data.image_size)
+        keyego_T_cams = np.stack([c.keyego_T_cam(rec.global_T_ego) for c in rec.cameras])  # N, 4, 4
+        origin = camera_center(keyego_T_cams) if cfg.data.align_camera_center else np.zeros(3)
+        bda = sample_bda(rng, cfg=cfg.augment, train=self.train)
+        bev_T_ego = bev_T_ego_matrix(bda, origin)  # 4, 4
+        bev_T_cam = bev_T_ego @ keyego_T_cams  # N, 4, 4
+
+        mean = np.asarray(cfg.data.mean, dtype=np.float32)
+        std = np.asarray(cfg.data.std, dtype=np.float32)
+        images, posts = [], []
+        for cam in rec.cameras:
+            path = self.dataroot / cam.image_path
+            img = read_image_rgb(path)
+            h, w = img.shape[:2]
+            if cam.width and cam.height and (w, h) != (cam.width, cam.height):
+                raise UserError(f"{path}: image is {w}x{h}, the tables say {cam.width}x{cam.height}")
+            aug = sample_image_aug(rng, src_size=(h, w), out_size=out_size, cfg=cfg.augment, train=self.train)
+            posts.append(image_aug_matrix(aug))
+            warped = (warp_image(img, aug).astype(np.float32) - mean) / std  # H, W, 3
+            images.append(torch.from_numpy(np.ascontiguousarray(warped.transpose(2, 0, 1))))  # 3, H, W
+        post_T_img = np.stack(posts)  # N, 3, 3
+        pix_T_cam = np.stack([c.intrinsics for c in rec.cameras])  # N, 3, 3
+
+        depth = None
+        if self.with_depth:
+            points = read_lidar_points(self.dataroot / rec.lidar.path)
+            rng_d = depth_target_range(cfg)
+            depth = torch.from_numpy(np.stack([
+                depth_map(lidar_to_camera(points, rec.lidar, cam), cam.intrinsics, post,
+                          image_size=out_size, stride=cfg.data.depth_stride, depth_range=rng_d)
+                for cam, post in zip(rec.cameras, posts)]))  # N, Hf, Wf
+
+        boxes, labels, num_points = gt_boxes_ego(rec)
+        if cfg.data.filter_empty_gt:
+            keep = num_points > 0
+            boxes, labels = boxes[keep], labels[keep]
+        boxes = transform_boxes(boxes, bev_T_ego)
+        x0, y0, x1, y1 = cfg.data.gt_xy_range
+        keep = (boxes[:, 0] >= x0) & (boxes[:, 0] <= x1) & (boxes[:, 1] >= y0) & (boxes[:, 1] <= y1)
+        boxes, labels = boxes[keep], labels[keep]
+
+        return DetectionItem(
+            images=torch.stack(images),
+            pix_T_cam=torch.from_numpy(pix_T_cam),
+            post_T_img=torch.from_numpy(post_T_img),
+            bev_T_cam=torch.from_numpy(bev_T_cam),
+            gt_boxes=torch.from_numpy(boxes.astype(np.float32)),
+            gt_labels=torch.from_numpy(labels),
+            depth_target=depth,
+            ego_T_bev=torch.from_numpy(np.linalg.inv(bev_T_ego)),
+            global_T_ego=torch.from_numpy(np.asarray(rec.global_T_ego, dtype=np.float64)),
+            sample_token=rec.token,
+            scene_token=rec.scene_token,
+        )
+
+
+def collate(items: Sequence[DetectionItem]) -> Batch:
+    """Stack items into a `Batch` (GT stays a per-sample list; depth targets only if every item has them)."""
+    if not items:
+        raise ValueError("collate needs at least one item")
+    depth = None
+    if all(it.depth_target is not None for it in items):
+        depth = torch.stack([it.depth_target for it in items])  # B, N, Hf, Wf
+    return Batch(
+        images=torch.stack([it.images for it in items]),  # B, N, 3, H, W
+        geometry=CameraGeometry(
+            pix_T_cam=torch.stack([it.pix_T_cam for it in items]),  # B, N, 3, 3
+            post_T_img=torch.stack([it.post_T_img for it in items]),  # B, N, 3, 3
+            bev_T_cam=torch.stack([it.bev_T_cam for it in items]),  # B, N, 4, 4
+        ),
+        gt_boxes=[it.gt_boxes for it in items],
+        gt_labels=[it.gt_labels for it in items],
+        depth_target=depth,
+        ego_T_bev=torch.stack([it.ego_T_bev for it in items]),  # B, 4, 4
+        global_T_ego=torch.stack([it.global_T_ego for it in items]),  # B, 4, 4
+        sample_tokens=[it.sample_token for it in items],
+        scene_tokens=[it.scene_token for it in items],
+    )

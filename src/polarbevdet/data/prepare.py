@@ -1,0 +1,196 @@
+"""`prepare-data`: a nuScenes dataroot -> one info file per split + `summary.json`, written atomically.
+
+Output folder:
+    <out>/infos_<split>.npz   one per split (schema: docs/info_format.md)
+    <out>/summary.json        {"splits": {name: {"samples": n, "boxes": {class: n}}}}
+where `boxes` counts the GT boxes of each detection class with >= 1 lidar + radar point (the boxes the
+nuScenes detection metric keeps after its point filter, before the range filter).
+
+Everything is validated (tables, references, splits, sensor files) and written into a fresh temporary
+folder beside `<out>` first; only a complete result is moved into place, so a failure leaves `<out>`
+exactly as it was (absent if it did not exist).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from polarbevdet.data.classes import DETECTION_CLASSES, TABLE_NAMES
+from polarbevdet.data.infos import info_path, save_infos
+from polarbevdet.data.records import SampleRecord
+from polarbevdet.data.samples import load_samples
+from polarbevdet.data.splits import resolve_split_scenes
+from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.errors import UserError
+from polarbevdet.utils.atomic import write_json_atomic
+from polarbevdet.utils.progress import ProgressSteps, progress
+
+DEFAULT_VERSION = "v1.0-synth"
+
+
+def _version_folders(root: Path) -> list[str]:
+    return sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "sample.json").is_file())
+
+
+def default_dataroot() -> Path:
+    """$POLARBEV_DATAROOT, else the source checkout's embedded `data_samples/`, else ./data_samples."""
+    env = os.environ.get("POLARBEV_DATAROOT", "").strip()
+    if env:
+        return Path(env)
+    import polarbevdet
+
+    candidates = [Path(polarbevdet.__file__).resolve().parents[2] / "data_samples", Path.cwd() / "data_samples"]
+    for c in candidates:
+        if c.is_dir() and _version_folders(c):
+            return c
+    raise UserError(f"no --dataroot given and no data_samples/ with a version folder found (looked in "
+                    f"{candidates[0]} and {candidates[1]}); it ships with the source checkout, or pass --dataroot")
+
+
+def detect_version(dataroot: str | os.PathLike) -> str:
+    """The only version folder (one holding sample.json) of `dataroot`, else v1.0-synth if present."""
+    root = Path(dataroot)
+    if not root.is_dir():
+        raise UserError(f"dataroot {root}: folder not found")
+    found = _version_folders(root)
+    if len(found) == 1:
+        return found[0]
+    if DEFAULT_VERSION in found:
+        return DEFAULT_VERSION
+    what = f"several version folders ({', '.join(found)})" if found else "no version folder with sample.json"
+    raise UserError(f"dataroot {root}: {what}; pass --version")
+
+
+def count_boxes(samples: Sequence[SampleRecord]) -> dict[str, int]:
+    """GT boxes per detection class with >= 1 lidar + radar point."""
+    counts = np.zeros(len(DETECTION_CLASSES), dtype=np.int64)
+    for r in samples:
+        keep = r.gt.num_points >= 1
+        counts += np.bincount(r.gt.labels[keep], minlength=len(DETECTION_CLASSES))
+    return {c: int(n) for c, n in zip(DETECTION_CLASSES, counts)}
+
+
+def load_tables_with_progress(tables: NuScenesTables) -> NuScenesTables:
+    """Parse and index all 13 tables, with a bar weighted by file size (JSON parsing dominates)."""
+    sizes = {n: (tables.table_dir / f"{n}.json").stat().st_size for n in TABLE_NAMES}
+    with ProgressSteps(total=sum(sizes.values()), description="reading tables (bytes)") as bar:
+        for n in sorted(TABLE_NAMES, key=sizes.get):
+            tables.index(n)
+            bar.advance(sizes[n])
+    return tables
+
+
+def _install(tmp: Path, out: Path) -> None:
+    """Move the finished files of `tmp` into `out` (whole-folder rename when `out` does not exist yet)."""
+    if not out.exists():
+        os.replace(tmp, out)
+        return
+    names = sorted(p.name for p in tmp.iterdir())
+    for name in sorted(names, key=lambda n: n == "summary.json"):  # summary last: it marks completion
+        os.replace(tmp / name, out / name)
+
+
+def prepare_data(
+    dataroot: str | os.PathLike,
+    version: str,
+    out: str | os.PathLike,
+    splits: Sequence[str] | str | None = None,
+    split_file: str | os.PathLike | None = None,
+    tables_only: bool = False,
+) -> dict[str, Any]:
+    """Write the info file of each split and `summary.json` to `out`; return the summary.
+
+    `splits`: names (list or comma-separated); `split_file`: a JSON `{"name": [scene names]}`; neither ->
+    the splits of `<version>/splits.json`, else the official ones of the version. `tables_only` skips the
+    sensor-file check (GT, poses and calibration only; cameras may then be absent from the tables).
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a folder")
+    tables = NuScenesTables(dataroot, version)
+    load_tables_with_progress(tables)
+    split_scenes = resolve_split_scenes(splits, split_file=split_file, version=version, tables=tables)
+
+    union: list[str] = []
+    seen: set[str] = set()
+    for scenes in split_scenes.values():
+        union.extend(s for s in scenes if not (s in seen or seen.add(s)))
+    samples = load_samples(tables.dataroot, version, scenes=union, check_files=not tables_only, tables=tables)
+    by_scene: dict[str, list[SampleRecord]] = {}
+    for r in samples:
+        by_scene.setdefault(r.scene_name, []).append(r)
+    order = {r.token: i for i, r in enumerate(samples)}
+    dataroot_abs = str(Path(tables.dataroot).resolve())
+    del tables  # the parsed tables (GBs on trainval) are not needed for writing
+
+    summary: dict[str, Any] = {"splits": {}}
+    created = [p for p in out.absolute().parents if not p.exists()]  # deepest first
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    ok = False
+    try:
+        for name in progress(list(split_scenes), description="writing info files"):
+            recs = [r for s in split_scenes[name] for r in by_scene.get(s, [])]
+            recs.sort(key=lambda r: order[r.token])  # sample-table order, as the devkit
+            meta = {"split": name, "version": version, "dataroot": dataroot_abs,
+                    "scenes": list(split_scenes[name]), "tables_only": bool(tables_only)}
+            save_infos(info_path(tmp, name), recs, meta=meta)
+            summary["splits"][name] = {"samples": len(recs), "boxes": count_boxes(recs)}
+        write_json_atomic(tmp / "summary.json", summary)
+        _apply_umask(tmp)
+        _install(tmp, out)
+        ok = True
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+        if not ok:
+            for p in created:  # folders made for --out, removed again if the run failed
+                try:
+                    p.rmdir()
+                except OSError:
+                    break
+    return summary
+
+
+def summary_table(summary: dict[str, Any], title: str = "prepare-data summary"):
+    """A rich Table with one column per split: samples, then per class the GT boxes with >= 1 point."""
+    from rich.table import Table
+
+    names = list(summary["splits"])
+    table = Table(title=title, caption="boxes: GT with >= 1 lidar+radar point")
+    table.add_column("", style="bold")
+    for name in names:
+        table.add_column(name, justify="right")
+    table.add_row("samples", *(f"{summary['splits'][n]['samples']:,}" for n in names), end_section=True)
+    for c in DETECTION_CLASSES:
+        table.add_row(c, *(f"{summary['splits'][n]['boxes'][c]:,}" for n in names))
+    totals = [sum(summary["splits"][n]["boxes"].values()) for n in names]
+    table.add_row("all boxes", *(f"{t:,}" for t in totals), style="bold")
+    return table
+
+
+def _umask() -> int:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _apply_umask(folder: Path) -> None:
+    """Temporary files and folders are private (0600/0700); give the results the user's normal modes."""
+    mask = _umask()
+    os.chmod(folder, 0o777 & ~mask)
+    for p in folder.iterdir():
+        os.chmod(p, 0o666 & ~mask)

@@ -1,0 +1,340 @@
+"""nuScenes tables -> one `SampleRecord` per key frame (self-contained; no nuscenes-devkit at run time).
+
+For each key-frame sample of the chosen scenes (sample-table order):
+- the key-frame `sample_data` of LIDAR_TOP and of the 6 cameras (the devkit's `sample['data']`: the
+  key-frame record of each channel; if a channel has several, the last in table order, as the devkit);
+- the calibration (`calibrated_sensor`: sensor -> ego, intrinsics) and the ego pose of *each* record at
+  its own timestamp (`ego_pose`), as `nusc.get_sample_data` uses them;
+- the GT of the 10 detection classes from `polarbevdet.data.annotations` (the one implementation of the
+  category mapping, attributes and the devkit velocity rule, shared with the metric), moved into the key
+  frame's ego frame: centre `R^T (c - t)`, yaw of the box's +x axis in ego, velocity rotated by `R^T`
+  (as mmdetection3d's converter and the devkit's `Box.rotate` do).
+
+Everything per record is gathered in one pass over each table, then converted with vectorised numpy
+(quaternions -> matrices for all poses and boxes at once); records hold views into the stacked arrays.
+File names are checked lexically (`tables.check_relative_name`) and, with `check_files`, for existence.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from polarbevdet.data.annotations import load_annotations
+from polarbevdet.data.classes import CAMERA_CHANNELS, CLASS_INDEX, LIDAR_CHANNEL
+from polarbevdet.data.records import CameraRecord, GTBoxes, LidarRecord, SampleRecord
+from polarbevdet.data.tables import NuScenesTables, check_relative_name, gc_paused
+from polarbevdet.errors import UserError
+from polarbevdet.geometry.transforms import quat_to_matrix
+
+SENSOR_SLOTS: tuple[str, ...] = (LIDAR_CHANNEL, *CAMERA_CHANNELS)  # slot 0 = lidar, 1..6 = cameras
+_SLOT = {ch: i for i, ch in enumerate(SENSOR_SLOTS)}
+_NUM_SLOTS = len(SENSOR_SLOTS)
+MAX_MISSING_LISTED = 5
+
+
+def _float_rows(values: list[Any], width: int, what: list[str], field: str) -> np.ndarray:
+    """Stack lists of `width` numbers into (n, width) float64; a one-line error names the first bad one."""
+    if not values:
+        return np.zeros((0, width))
+    try:
+        arr = np.array(values, dtype=np.float64)
+        if arr.shape == (len(values), width) and np.isfinite(arr).all():
+            return arr
+    except (TypeError, ValueError):
+        pass
+    for v, w in zip(values, what):
+        try:
+            ok = np.asarray(v, dtype=np.float64).shape == (width,) and np.isfinite(np.asarray(v, np.float64)).all()
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise UserError(f"{w} field '{field}' = {v!r}: expected {width} finite numbers")
+    raise UserError(f"field '{field}': expected {width} finite numbers")  # pragma: no cover
+
+
+def _rotations(quats: np.ndarray, what: list[str], field: str) -> np.ndarray:
+    """(n, 4) w, x, y, z -> (n, 3, 3); zero quaternions are bad input."""
+    norm = np.linalg.norm(quats, axis=-1)
+    bad = np.flatnonzero(norm < 1e-9)
+    if bad.size:
+        raise UserError(f"{what[bad[0]]} field '{field}' = {quats[bad[0]].tolist()}: not a rotation quaternion")
+    return quat_to_matrix(quats)
+
+
+def _transforms(rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    """(n, 3, 3), (n, 3) -> (n, 4, 4) homogeneous transforms."""
+    out = np.zeros((rot.shape[0], 4, 4))
+    out[:, :3, :3] = rot
+    out[:, :3, 3] = trans
+    out[:, 3, 3] = 1.0
+    return out
+
+
+@dataclass
+class _Selection:
+    sample_recs: list[dict]  # S sample records in table order
+    scene_names: list[str]  # S
+    picked: list[dict | None]  # S * 7 key-frame sample_data records (slot order of SENSOR_SLOTS)
+
+
+def _select(tables: NuScenesTables, scenes: Sequence[str] | None) -> _Selection:
+    scene_tab = tables.table("scene")
+    tables.index("scene")
+    name_of: dict[str, str] = {s["token"]: tables.field("scene", s, "name") for s in scene_tab}
+    if scenes is None:
+        wanted = set(name_of)
+    else:
+        scenes = list(scenes)
+        known = set(name_of.values())
+        missing = [s for s in scenes if s not in known]
+        if missing:
+            raise UserError(f"scene(s) {', '.join(map(repr, missing[:MAX_MISSING_LISTED]))} not in table scene "
+                            f"of {tables.table_dir}")
+        keep = set(scenes)
+        wanted = {tok for tok, name in name_of.items() if name in keep}
+
+    sample_index = tables.index("sample")
+    sample_recs, scene_names = [], []
+    for rec in tables.table("sample"):
+        stok = tables.field("sample", rec, "scene_token")
+        if stok not in name_of:
+            tables.follow("sample", rec, "scene_token", "scene")  # dangling -> one-line error
+        if stok in wanted:
+            for f in ("prev", "next"):
+                ref = tables.field("sample", rec, f)
+                if ref != "" and ref not in sample_index:
+                    tables.follow("sample", rec, f, "sample")
+            ts = tables.field("sample", rec, "timestamp")
+            if not isinstance(ts, int) or isinstance(ts, bool):
+                raise UserError(f"table sample: record {rec['token']} field 'timestamp' = {ts!r}: expected µs (int)")
+            sample_recs.append(rec)
+            scene_names.append(name_of[stok])
+
+    # calibrated_sensor token -> slot (None for radar and other channels).
+    sensor_channel = {s["token"]: tables.field("sensor", s, "channel") for s in tables.table("sensor")}
+    cs_slot: dict[str, int | None] = {}
+    for cs in tables.table("calibrated_sensor"):
+        st = tables.field("calibrated_sensor", cs, "sensor_token")
+        if st not in sensor_channel:
+            tables.follow("calibrated_sensor", cs, "sensor_token", "sensor")
+        cs_slot[cs["token"]] = _SLOT.get(sensor_channel[st])
+
+    row_of = {rec["token"]: i for i, rec in enumerate(sample_recs)}
+    picked: list[dict | None] = [None] * (len(sample_recs) * _NUM_SLOTS)
+    for sd in tables.table("sample_data"):
+        try:
+            if not sd["is_key_frame"]:
+                continue
+            st = sd["sample_token"]
+            cst = sd["calibrated_sensor_token"]
+        except (KeyError, TypeError):
+            for f in ("is_key_frame", "sample_token", "calibrated_sensor_token"):
+                tables.field("sample_data", sd, f)
+            raise
+        row = row_of.get(st)
+        if row is None:
+            if st not in sample_index:
+                tables.follow("sample_data", sd, "sample_token", "sample")
+            continue
+        slot = cs_slot.get(cst, -1)
+        if slot == -1:
+            tables.follow("sample_data", sd, "calibrated_sensor_token", "calibrated_sensor")
+        if slot is not None:
+            picked[row * _NUM_SLOTS + slot] = sd  # last key frame of a channel wins, as in the devkit
+    return _Selection(sample_recs, scene_names, picked)
+
+
+def _gt_boxes(tables: NuScenesTables, tokens: list[str], key_global_T_ego: np.ndarray) -> list[GTBoxes]:
+    """GT of each sample in its key-frame ego frame (vectorised over all boxes of all samples)."""
+    anns = load_annotations(tables, tokens)
+    per = [anns[t] for t in tokens]
+    counts = np.array([len(a) for a in per], dtype=np.int64)
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    cat = lambda name, w: (np.concatenate([getattr(a, name) for a in per]).reshape(-1, w)  # noqa: E731
+                           if per else np.zeros((0, w)))
+    trans, size_wlh, rot, vel = cat("translation", 3), cat("size_wlh", 3), cat("rotation", 4), cat("velocity", 2)
+    n_lidar = np.concatenate([a.num_lidar_pts for a in per]).astype(np.int64) if per else np.zeros(0, np.int64)
+    n_radar = np.concatenate([a.num_radar_pts for a in per]).astype(np.int64) if per else np.zeros(0, np.int64)
+
+    box_sample = np.repeat(np.arange(len(tokens)), counts)  # M
+    pose = key_global_T_ego[box_sample]  # M, 4, 4
+    r_t = np.swapaxes(pose[:, :3, :3], 1, 2)  # M, 3, 3  ego_R_global
+    center_ego = np.einsum("mij,mj->mi", r_t, trans - pose[:, :3, 3])  # M, 3
+    x_axis = quat_to_matrix(rot)[:, :, 0] if len(rot) else np.zeros((0, 3))  # M, 3  box +x in global
+    x_ego = np.einsum("mij,mj->mi", r_t, x_axis)  # M, 3
+    yaw_ego = np.arctan2(x_ego[:, 1], x_ego[:, 0])  # M
+    vel3 = np.concatenate([vel, np.zeros((len(vel), 1))], axis=1)  # M, 3
+    vel_ego = np.einsum("mij,mj->mi", r_t, vel3)[:, :2]  # M, 2  rotated, not translated
+    size_lwh = size_wlh[:, [1, 0, 2]]  # M, 3
+    names = [n for a in per for n in a.detection_names]
+    labels = np.array([CLASS_INDEX[n] for n in names], dtype=np.int64)
+
+    for arr in (center_ego, size_lwh, yaw_ego, vel_ego, trans, rot, vel, labels, n_lidar, n_radar):
+        arr.flags.writeable = False
+    out = []
+    for s, a in enumerate(per):
+        lo, hi = int(bounds[s]), int(bounds[s + 1])
+        out.append(GTBoxes(
+            center_ego=center_ego[lo:hi], size_lwh=size_lwh[lo:hi], yaw_ego=yaw_ego[lo:hi],
+            velocity_ego=vel_ego[lo:hi], center_global=trans[lo:hi], rotation_global=rot[lo:hi],
+            velocity_global=vel[lo:hi], labels=labels[lo:hi], attributes=list(a.attribute_names),
+            num_lidar_pts=n_lidar[lo:hi], num_radar_pts=n_radar[lo:hi], visibility=list(a.visibility_tokens),
+            instance_tokens=list(a.instance_tokens), annotation_tokens=list(a.tokens),
+        ))
+    return out
+
+
+class _Names:
+    """Lazy 'table T: record TOKEN' labels for error messages (built only when one is needed)."""
+
+    def __init__(self, table: str, records: list[dict]) -> None:
+        self.table, self.records = table, records
+
+    def __getitem__(self, i: int) -> str:
+        return f"table {self.table}: record {self.records[i].get('token', '?')}"
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self.records)))
+
+
+def _follow_all(tables: NuScenesTables, records: list[dict], field: str, target: str) -> list[dict]:
+    """`tables.follow` for many records at once (one dict lookup each; the slow path names the bad one)."""
+    index, rows = tables.index(target), tables.table(target)
+    try:
+        return [rows[index[r[field]]] for r in records]
+    except (KeyError, TypeError):
+        for r in records:
+            tables.follow("sample_data", r, field, target)
+        raise
+
+
+def _missing_files_error(root: Path, missing: list[str], total: int) -> UserError:
+    listed = ", ".join(missing[:MAX_MISSING_LISTED])
+    more = f" and {len(missing) - MAX_MISSING_LISTED} more" if len(missing) > MAX_MISSING_LISTED else ""
+    return UserError(f"{len(missing)} of {total} sensor files named by the tables are missing under {root}: "
+                     f"{listed}{more} (prepare-data --tables-only prepares GT, poses and calibration without them)")
+
+
+def load_samples(
+    dataroot: str | os.PathLike,
+    version: str,
+    scenes: Sequence[str] | None = None,
+    check_files: bool = True,
+    tables: NuScenesTables | None = None,
+) -> list[SampleRecord]:
+    """Key-frame samples of the given scene names (all scenes if None), in sample-table order.
+
+    The arrays of the records are read-only views into stacked arrays (calibration matrices are shared
+    by all records of a sensor and scene); copy them before editing in place. Every sample needs a
+    key-frame LIDAR_TOP record; the 6 cameras are required too unless
+    `check_files=False` (evaluation-only dataroots may hold LIDAR_TOP alone), in which case a record
+    lists the cameras present, in CAMERA_CHANNELS order. With `check_files`, sensor files the tables name
+    but the disk lacks are a `UserError` listing the first few. `tables` reuses already parsed tables.
+    """
+    with gc_paused():  # millions of acyclic records: the cyclic collector would only rescan them
+        return _load_samples(dataroot, version, scenes, check_files, tables)
+
+
+def _load_samples(dataroot, version, scenes, check_files, tables) -> list[SampleRecord]:
+    if tables is None:
+        tables = NuScenesTables(dataroot, version)
+    root = tables.dataroot
+    sel = _select(tables, scenes)
+    n = len(sel.sample_recs)
+
+    # Gather the picked sample_data with their calibration and ego pose.
+    flat: list[dict] = []
+    slots: list[int] = []
+    for row, rec in enumerate(sel.sample_recs):
+        base = row * _NUM_SLOTS
+        if sel.picked[base] is None:
+            raise UserError(f"table sample_data: sample {rec['token']} has no key-frame {LIDAR_CHANNEL} record")
+        for slot in range(_NUM_SLOTS):
+            sd = sel.picked[base + slot]
+            if sd is None:
+                if check_files:
+                    raise UserError(f"table sample_data: sample {rec['token']} has no key-frame "
+                                    f"{SENSOR_SLOTS[slot]} record (needed for images; --tables-only skips cameras)")
+                continue
+            flat.append(sd)
+            slots.append(base + slot)
+    cs_recs = _follow_all(tables, flat, "calibrated_sensor_token", "calibrated_sensor")
+    ep_recs = _follow_all(tables, flat, "ego_pose_token", "ego_pose")
+    what = _Names("sample_data", flat)
+
+    # Calibration: one record per sensor and scene (or log), shared by many sample_data -> convert once.
+    cs_pos: dict[int, int] = {}
+    cs_of = [cs_pos.setdefault(id(c), len(cs_pos)) for c in cs_recs]  # K  index into the unique records
+    cs_uniq = list({id(c): c for c in cs_recs}.values())
+    cs_what = _Names("calibrated_sensor", cs_uniq)
+    ego_T_sensor_u = _transforms(
+        _rotations(_float_rows([tables.field("calibrated_sensor", c, "rotation") for c in cs_uniq], 4, cs_what,
+                               "rotation"), cs_what, "rotation"),
+        _float_rows([tables.field("calibrated_sensor", c, "translation") for c in cs_uniq], 3, cs_what, "translation"))
+    ep_what = _Names("ego_pose", ep_recs)
+    global_T_ego = _transforms(
+        _rotations(_float_rows([tables.field("ego_pose", e, "rotation") for e in ep_recs], 4, ep_what, "rotation"),
+                   ep_what, "rotation"),
+        _float_rows([tables.field("ego_pose", e, "translation") for e in ep_recs], 3, ep_what, "translation"))
+    names = [check_relative_name(tables.field("sample_data", sd, "filename"), lambda k=k: f"{what[k]} field 'filename'",
+                                 root) for k, sd in enumerate(flat)]
+    stamps = [tables.field("sample_data", sd, "timestamp") for sd in flat]
+    sizes = [(sd.get("width") or 0, sd.get("height") or 0) for sd in flat]
+    if not all(type(t) is int for t in stamps):
+        k = next(k for k, t in enumerate(stamps) if type(t) is not int)
+        raise UserError(f"{what[k]} field 'timestamp' = {stamps[k]!r}: expected µs (int)")
+    if not all(type(w) is int and type(h) is int and w >= 0 and h >= 0 for w, h in sizes):
+        k = next(k for k, (w, h) in enumerate(sizes) if not (type(w) is int and type(h) is int and w >= 0 and h >= 0))
+        raise UserError(f"{what[k]} fields 'width'/'height' = {sizes[k]!r}: expected pixels (int)")
+    intr_u = np.zeros((len(cs_uniq), 3, 3))
+    cam_u = sorted({cs_of[k] for k, s in enumerate(slots) if s % _NUM_SLOTS})
+    if cam_u:
+        ks = [cs_uniq[i].get("camera_intrinsic") for i in cam_u]
+        try:
+            arr = np.array(ks, dtype=np.float64)
+            ok = arr.shape == (len(ks), 3, 3) and np.isfinite(arr).all()
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            for i, k in zip(cam_u, ks):
+                if np.asarray(k, dtype=object).shape != (3, 3):
+                    raise UserError(f"{cs_what[i]} field 'camera_intrinsic' = {k!r}: expected a 3x3 matrix")
+            raise UserError("table calibrated_sensor: field 'camera_intrinsic' holds non-numbers")
+        intr_u[cam_u] = arr
+
+    if check_files:
+        missing = [nm for nm in names if not os.path.isfile(os.path.join(root, nm))]
+        if missing:
+            raise _missing_files_error(root, missing, len(names))
+
+    # Key-frame ego pose per sample = that of its LIDAR_TOP record (the first of each row).
+    starts = np.searchsorted(np.asarray(slots, dtype=np.int64) // _NUM_SLOTS, np.arange(n + 1))
+    key_pose = global_T_ego[starts[:-1]] if n else np.zeros((0, 4, 4))
+    tokens = [r["token"] for r in sel.sample_recs]
+    gts = _gt_boxes(tables, tokens, key_pose)
+
+    for arr in (ego_T_sensor_u, intr_u, global_T_ego):
+        arr.flags.writeable = False  # records share these views (one calibration serves a whole scene)
+    sensor_T = list(ego_T_sensor_u)
+    intr_l = list(intr_u)
+    pose_l = list(global_T_ego)
+    sd_tok = [sd["token"] for sd in flat]
+    out: list[SampleRecord] = []
+    starts_l = starts.tolist()
+    for row, rec in enumerate(sel.sample_recs):
+        k0, k1 = starts_l[row], starts_l[row + 1]
+        lidar = LidarRecord(path=names[k0], timestamp=stamps[k0], ego_T_lidar=sensor_T[cs_of[k0]],
+                            global_T_ego=pose_l[k0], sample_data_token=sd_tok[k0])
+        cams = [CameraRecord(channel=SENSOR_SLOTS[slots[k] % _NUM_SLOTS], image_path=names[k], timestamp=stamps[k],
+                             intrinsics=intr_l[cs_of[k]], ego_T_cam=sensor_T[cs_of[k]], global_T_ego=pose_l[k],
+                             width=sizes[k][0], height=sizes[k][1], sample_data_token=sd_tok[k])
+                for k in range(k0 + 1, k1)]
+        out.append(SampleRecord(token=rec["token"], scene_token=rec["scene_token"], scene_name=sel.scene_names[row],
+                                timestamp=rec["timestamp"], prev=rec["prev"], next=rec["next"], lidar=lidar,
+                                cameras=cams, gt=gts[row]))
+    return out

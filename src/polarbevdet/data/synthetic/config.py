@@ -1,0 +1,102 @@
+"""Configuration of the synthetic nuScenes-format generator (`polarbev make-synthetic`)."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, fields, replace
+
+from polarbevdet.errors import UserError
+
+# Full-size nuScenes camera images; the real intrinsics are given for this size.
+NUSCENES_IMAGE_SIZE: tuple[int, int] = (1600, 900)
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """What to generate. Every field is validated by `validated()`; the output is a pure function of it.
+
+    seed:               master seed; the same config gives byte-identical output.
+    scenes:             number of scenes (`synth-0000`, ...), each ~`samples_per_scene / 2` seconds long.
+    samples_per_scene:  key frames per scene at 2 Hz (nuScenes: ~40).
+    objects_per_scene:  object instances placed along each scene's road (incl. a few non-detection objects).
+    resolution:         (width, height) of the rendered images; intrinsics are the real ones scaled to it.
+    tables_only:        write the 13 tables (sample_data records included) but no image / LiDAR files;
+                        num_lidar_pts and visibility are then analytic estimates (no ray casting).
+    version:            name of the version folder (the `version` argument of NuScenes()).
+    val_fraction:       fraction of scenes (the last ones) in the `val` split; at least one when scenes >= 2.
+    workers:            processes that render samples (0 = in-process); output does not depend on it.
+    jpeg_quality:       Pillow JPEG quality of the camera images.
+    lidar_azimuth_steps: LiDAR firings per revolution and beam (real HDL-32E in nuScenes: 1084).
+    lidar_max_range:    metres; returns farther away are dropped.
+    annotation_range:   metres from the ego (xy) within which objects are annotated in a key frame.
+    """
+
+    seed: int = 0
+    scenes: int = 4
+    samples_per_scene: int = 10
+    objects_per_scene: int = 60
+    resolution: tuple[int, int] = (800, 450)
+    tables_only: bool = False
+    version: str = "v1.0-synth"
+    val_fraction: float = 0.25
+    workers: int = 0
+    jpeg_quality: int = 88
+    lidar_azimuth_steps: int = 1084
+    lidar_max_range: float = 80.0
+    annotation_range: float = 80.0
+
+    def validated(self) -> "SyntheticConfig":
+        """Check every field; raise a one-line `UserError` naming the first bad one."""
+        def bad(name: str, expected: str) -> UserError:
+            return UserError(f"synthetic config: {name}={getattr(self, name)!r}, expected {expected}")
+
+        for name in ("seed", "scenes", "samples_per_scene", "objects_per_scene", "workers", "jpeg_quality",
+                     "lidar_azimuth_steps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise bad(name, "an integer")
+        if not 0 <= self.seed < 2**31:
+            raise bad("seed", "an integer in [0, 2^31)")
+        if not 1 <= self.scenes <= 100_000:
+            raise bad("scenes", "an integer in [1, 100000]")
+        if not 1 <= self.samples_per_scene <= 1000:
+            raise bad("samples_per_scene", "an integer in [1, 1000]")
+        if not 0 <= self.objects_per_scene <= 500:
+            raise bad("objects_per_scene", "an integer in [0, 500]")
+        if not 0 <= self.workers <= 64:
+            raise bad("workers", "an integer in [0, 64]")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise bad("jpeg_quality", "an integer in [1, 100]")
+        if not 64 <= self.lidar_azimuth_steps <= 8192:
+            raise bad("lidar_azimuth_steps", "an integer in [64, 8192]")
+        res = self.resolution
+        if (not isinstance(res, tuple) or len(res) != 2 or not all(isinstance(v, int) for v in res)
+                or not (16 <= res[0] <= 4000 and 16 <= res[1] <= 4000)):
+            raise bad("resolution", "(width, height) with 16 <= each <= 4000")
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}", str(self.version)) or self.version in (".", ".."):
+            raise bad("version", "a folder name of letters, digits, '.', '_' or '-' such as v1.0-synth")
+        if not 0.0 <= float(self.val_fraction) < 1.0:
+            raise bad("val_fraction", "a number in [0, 1)")
+        if not 10.0 <= float(self.lidar_max_range) <= 250.0:
+            raise bad("lidar_max_range", "metres in [10, 250]")
+        if not 10.0 <= float(self.annotation_range) <= 250.0:
+            raise bad("annotation_range", "metres in [10, 250]")
+        return self
+
+    def with_overrides(self, **changes: object) -> "SyntheticConfig":
+        known = {f.name for f in fields(self)}
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise UserError(f"synthetic config: unknown field(s) {', '.join(unknown)}")
+        return replace(self, **changes).validated()  # type: ignore[arg-type]
+
+
+def parse_resolution(text: str) -> tuple[int, int]:
+    """'800x450' -> (800, 450); anything else is a one-line UserError."""
+    m = re.fullmatch(r"\s*(\d{1,5})\s*[xX]\s*(\d{1,5})\s*", str(text))
+    if not m:
+        raise UserError(f"--resolution {text!r}: expected WIDTHxHEIGHT, e.g. 800x450")
+    w, h = int(m.group(1)), int(m.group(2))
+    if not (16 <= w <= 4000 and 16 <= h <= 4000):
+        raise UserError(f"--resolution {text!r}: width and height must be in [16, 4000]")
+    return w, h

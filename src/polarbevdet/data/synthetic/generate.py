@@ -1,0 +1,256 @@
+"""Generate a synthetic nuScenes-format dataroot: worlds -> rendered sensors -> the 13 tables.
+
+`make_synthetic(out_dir, config)` builds everything in a temporary folder beside `out_dir` and renames it
+into place when complete, so a failure never leaves a half-written dataroot. Samples are rendered in
+worker processes (`config.workers`); results are consumed in scene / sample order, so the output is
+byte-identical whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import time
+from collections import Counter
+from dataclasses import asdict
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from polarbevdet.data.classes import CAMERA_CHANNELS, CATEGORY_TO_DETECTION, DETECTION_CLASSES, LIDAR_CHANNEL
+from polarbevdet.data.synthetic.config import SyntheticConfig
+from polarbevdet.data.synthetic.estimate import estimate_counts
+from polarbevdet.data.synthetic.frames import (FrameAnnotations, FrameTiming, annotations_at, global_T_ego, global_T_sensor,
+                                               keep_seen_tracks, scene_time, scene_timing)
+from polarbevdet.data.synthetic.world import SceneWorld, build_scene
+from polarbevdet.data.synthetic.writer import TableWriter, sensor_filename
+from polarbevdet.errors import UserError
+from polarbevdet.utils.atomic import atomic_directory
+
+MARKER = "synthetic.json"  # provenance file at the dataroot root; also marks a folder we may replace
+FORMAT_VERSION = 1
+
+
+# -- one key frame with files ------------------------------------------------------------------------
+def render_sample(world: SceneWorld, renderer, timing: FrameTiming, config: SyntheticConfig,
+                  root: Path | None) -> tuple[FrameAnnotations, dict]:
+    """Ray-cast the LiDAR, render the six cameras, write their files under `root` (if given), annotate.
+
+    Returns the annotations and the sensor outputs {'sweep', 'renders', 'global_T_lidar'} (for tests).
+    """
+    from polarbevdet.data.synthetic.lidar import cast_sweep
+    from polarbevdet.data.synthetic.render import CameraView
+    from polarbevdet.data.synthetic.sensors import rig
+
+    calib = rig(world.rig["calib_log"])
+    width, height = config.resolution
+    t_lidar = scene_time(world, timing.lidar_us)
+    global_T_lidar = global_T_sensor(world, timing.lidar_us, LIDAR_CHANNEL)
+    sweep = cast_sweep(world, world.cuboids_at(t_lidar), global_T_lidar, config.lidar_azimuth_steps,
+                       config.lidar_max_range)
+    points_global = sweep.points[:, :3].astype(np.float64) @ global_T_lidar[:3, :3].T + global_T_lidar[:3, 3]
+    visible: Counter = Counter()
+    covered: Counter = Counter()
+    renders = {}
+    for channel in CAMERA_CHANNELS:
+        us = timing.camera_us[channel]
+        view = CameraView(calib[channel].scaled_intrinsic(width, height),
+                          np.linalg.inv(global_T_sensor(world, us, channel)), width, height)
+        out = renderer.render(view, world.cuboids_at(scene_time(world, us)), scene_time(world, us))
+        ids = out.ids[out.ids >= 0]
+        if ids.size:
+            counts = np.bincount(ids)
+            for i in np.nonzero(counts)[0]:
+                visible[int(i)] += int(counts[i])
+        covered.update(out.silhouette)
+        if root is not None:
+            path = root / sensor_filename(world, channel, us, config.seed)
+            out.pil_image().save(path, format="JPEG", quality=config.jpeg_quality)
+        renders[channel] = out
+    if root is not None:
+        sweep.points.tofile(root / sensor_filename(world, LIDAR_CHANNEL, timing.lidar_us, config.seed))
+    fractions = {i: min(visible[i] / c, 1.0) for i, c in covered.items() if c > 0}
+    anns = annotations_at(world, timing, config, points_global=points_global, visible=fractions)
+    return anns, {"sweep": sweep, "renders": renders, "global_T_lidar": global_T_lidar}
+
+
+def tables_only_annotations(world: SceneWorld, timings: list[FrameTiming], config: SyntheticConfig) -> list:
+    """Annotations of every key frame with analytic point counts and visibility (no rendering)."""
+    from polarbevdet.data.synthetic.sensors import rig
+
+    lidar_z = rig(world.rig["calib_log"])[LIDAR_CHANNEL].translation[2]
+    wlh = np.array([a.size_wlh for a in world.actors]).reshape(-1, 3)
+    out = []
+    for tim in timings:
+        t = scene_time(world, tim.lidar_us)
+        x, y, _, yaw = world.actor_poses(t)
+        ego = global_T_ego(world, tim.lidar_us)[:3, 3]
+        est = estimate_counts(x, y, yaw, wlh, np.array([ego[0], ego[1], lidar_z]), config.lidar_azimuth_steps,
+                              config.lidar_max_range)
+        out.append(annotations_at(world, tim, config, points_global=None, visible=None, estimates=est))
+    return out
+
+
+# -- worker processes --------------------------------------------------------------------------------
+_CACHE: dict = {}
+
+
+def _render_task(task: tuple) -> tuple[int, list[tuple[int, FrameAnnotations]]]:
+    config, scene_index, samples, root = task
+    from polarbevdet.data.synthetic.render import Renderer
+
+    if _CACHE.get("key") != (config, scene_index):
+        world = build_scene(config, scene_index, geometry=True)
+        _CACHE.update(key=(config, scene_index), world=world, renderer=Renderer(world, *config.resolution),
+                      timings=scene_timing(world, config.samples_per_scene, config.seed))
+    world, renderer, timings = _CACHE["world"], _CACHE["renderer"], _CACHE["timings"]
+    return scene_index, [(k, render_sample(world, renderer, timings[k], config, Path(root))[0]) for k in samples]
+
+
+def _tasks(config: SyntheticConfig, root: Path, workers: int) -> list[tuple]:
+    n = config.samples_per_scene
+    chunk = max(2, min(10, math.ceil(n / max(workers, 1))))
+    return [(config, s, list(range(i, min(i + chunk, n))), str(root)) for s in range(config.scenes)
+            for i in range(0, n, chunk)]
+
+
+def _scene_results(config: SyntheticConfig, root: Path, workers: int) -> Iterator[tuple[int, list]]:
+    """(scene index, annotations per key frame) in scene order, rendering with `workers` processes."""
+    tasks = _tasks(config, root, workers)
+    pending: dict[int, dict[int, list]] = {}
+    if workers <= 1:
+        results = map(_render_task, tasks)
+        pool = None
+    else:
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        pool = ctx.Pool(workers)
+        results = pool.imap(_render_task, tasks)
+    try:
+        for scene_index, items in results:
+            got = pending.setdefault(scene_index, {})
+            got.update(items)
+            if len(got) == config.samples_per_scene:
+                yield scene_index, [got[k] for k in range(config.samples_per_scene)]
+                del pending[scene_index]
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+
+
+# -- orchestration -----------------------------------------------------------------------------------
+def _describe(world: SceneWorld) -> str:
+    lanes = sum(1 for b in world.bands if b.name.startswith("lane_"))
+    prof = world.ego.profile
+    if prof.is_static:
+        drive = "ego waiting"
+    elif prof.v1 == prof.v0:
+        drive = f"ego cruising at {prof.v0:.0f} m/s"
+    else:
+        drive = f"ego {'slowing' if prof.v1 < prof.v0 else 'speeding up'} from {prof.v0:.0f} to {prof.v1:.0f} m/s"
+    road = "straight road" if world.road.kappa == 0 else f"curve of radius {abs(1 / world.road.kappa):.0f} m"
+    side = "left-hand traffic" if world.rig["left_hand"] else "right-hand traffic"
+    return f"Synthetic {world.location}, {road}, {lanes} lanes, {side}, {drive}, {len(world.actors)} objects"
+
+
+def splits_for(config: SyntheticConfig, names: list[str]) -> dict[str, list[str]]:
+    """Last scenes to `val`; `synth_train` / `synth_val` are the same lists under names that the devkit
+    treats as custom splits (it maps `train` / `val` to the official scene lists)."""
+    n_val = 0 if len(names) < 2 else max(1, int(round(config.val_fraction * len(names))))
+    train, val = names[: len(names) - n_val], names[len(names) - n_val:]
+    return {"train": train, "val": val, "synth_train": train, "synth_val": val}
+
+
+def _check_out_dir(out_dir: Path) -> None:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UserError(f"--out {out_dir}: exists and is not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / MARKER).is_file():
+        raise UserError(f"--out {out_dir}: folder exists, is not empty and is not a synthetic dataroot "
+                        f"(no {MARKER}); choose a new folder")
+
+
+def make_synthetic(out_dir: str | os.PathLike, config: SyntheticConfig = SyntheticConfig(), *,
+                   progress: bool = False) -> dict:
+    """Write a synthetic nuScenes dataroot to `out_dir` (atomically; an earlier synthetic one is replaced).
+
+    Returns a summary: counts, seconds and the rate in samples/s.
+    """
+    config = config.validated()
+    out_dir = Path(out_dir)
+    _check_out_dir(out_dir)
+    workers = config.workers
+    t0 = time.perf_counter()
+    n_total = config.scenes * config.samples_per_scene
+    stats: Counter = Counter()
+    with atomic_directory(out_dir) as tmp, _Progress(progress, n_total, config.tables_only) as bar:
+        if not config.tables_only:
+            for ch in (*CAMERA_CHANNELS, LIDAR_CHANNEL):
+                (tmp / "samples" / ch).mkdir(parents=True, exist_ok=True)
+        writer = TableWriter(config)
+        names = []
+        if config.tables_only:
+            source = ((i, None) for i in range(config.scenes))
+        else:
+            source = _scene_results(config, tmp, workers)
+        for scene_index, anns in source:
+            world = build_scene(config, scene_index, geometry=False)
+            timings = scene_timing(world, config.samples_per_scene, config.seed)
+            if anns is None:
+                anns = tables_only_annotations(world, timings, config)
+            anns = keep_seen_tracks(anns)
+            writer.add_scene(world, timings, anns, _describe(world))
+            names.append(world.name)
+            for frame in anns:
+                for actor in frame.actor.tolist():
+                    stats[CATEGORY_TO_DETECTION.get(world.actors[actor].category, "other")] += 1
+            bar.advance(config.samples_per_scene)
+        splits = splits_for(config, names)
+        writer.write(tmp, splits)
+        provenance = {"generator": "polarbevdet make-synthetic", "format_version": FORMAT_VERSION,
+                      "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()
+                                 if k != "workers"}}
+        (tmp / MARKER).write_text(json.dumps(provenance, indent=1) + "\n", encoding="utf-8")
+    seconds = time.perf_counter() - t0
+    return {
+        "out_dir": str(out_dir), "version": config.version, "scenes": config.scenes, "samples": n_total,
+        "annotations": len(writer.tables["sample_annotation"]), "instances": len(writer.tables["instance"]),
+        "images": 0 if config.tables_only else n_total * len(CAMERA_CHANNELS), "tables_only": config.tables_only,
+        "splits": {k: len(v) for k, v in splits.items() if k in ("train", "val")},
+        "boxes_per_class": {c: stats.get(c, 0) for c in DETECTION_CLASSES},
+        "seconds": round(seconds, 3), "samples_per_second": round(n_total / max(seconds, 1e-9), 2),
+    }
+
+
+class _Progress:
+    """A rich progress bar with rate and ETA (or nothing)."""
+
+    def __init__(self, enabled: bool, total: int, tables_only: bool) -> None:
+        self.enabled, self.total, self.tables_only = enabled, total, tables_only
+        self._p = None
+
+    def __enter__(self) -> "_Progress":
+        if self.enabled:
+            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                                       TimeRemainingColumn)
+
+            self._p = Progress(TextColumn("[bold]make-synthetic"), BarColumn(), MofNCompleteColumn(),
+                               TextColumn("{task.fields[rate]}"),
+                               TimeElapsedColumn(), TimeRemainingColumn(), transient=False)
+            self._p.start()
+            self._task = self._p.add_task("samples", total=self.total, rate="")
+            self._t0 = time.perf_counter()
+        return self
+
+    def advance(self, n: int) -> None:
+        if self._p is not None:
+            self._p.advance(self._task, n)
+            done = self._p.tasks[0].completed
+            rate = done / max(time.perf_counter() - self._t0, 1e-9)
+            self._p.update(self._task, rate=f"{rate:.1f} samples/s")
+
+    def __exit__(self, *exc) -> None:
+        if self._p is not None:
+            self._p.stop()

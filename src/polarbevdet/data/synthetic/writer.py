@@ -1,0 +1,193 @@
+"""The 13 nuScenes tables of a synthetic dataroot, plus `splits.json`, the map placeholder and provenance.
+
+Records carry every official field (nuScenes schema v1.0; compare the real tables of fixture
+nuscenes-real-a). Tokens are 32-hex md5 digests of (seed, table, ids), so the same configuration gives the
+same tokens. As in real nuScenes, an `ego_pose` token equals the token of its `sample_data`, sample
+timestamps equal their LIDAR_TOP timestamps, and there is one `calibrated_sensor` per log and channel.
+Tables are written one record per line (valid JSON, diff-friendly, deterministic).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from polarbevdet.data.classes import ATTRIBUTES, LIDAR_CHANNEL, TABLE_NAMES
+from polarbevdet.data.synthetic.catalog import ATTRIBUTE_DESCRIPTIONS, CATEGORIES, VISIBILITY_LEVELS
+from polarbevdet.data.synthetic.config import SyntheticConfig
+from polarbevdet.data.synthetic.frames import FrameAnnotations, FrameTiming, scene_time
+from polarbevdet.data.synthetic.sensors import SENSOR_CHANNELS, ego_quaternion, rig
+from polarbevdet.data.synthetic.world import SceneWorld
+
+Record = dict
+
+
+def sensor_filename(world: SceneWorld, channel: str, timestamp: int, seed: int) -> str:
+    ext = "pcd.bin" if channel == LIDAR_CHANNEL else "jpg"
+    return f"samples/{channel}/{log_name(world, seed)}__{channel}__{timestamp}.{ext}"
+
+
+def log_name(world: SceneWorld, seed: int) -> str:
+    day = np.datetime64(world.start_us - (world.start_us % 86_400_000_000), "us").astype("datetime64[D]")
+    return f"{world.rig['vehicle']}-{day}-synth-s{seed}-log{world.log_index:04d}"
+
+
+class TableWriter:
+    """Accumulates the records of all scenes; `write(folder)` dumps the version folder."""
+
+    def __init__(self, config: SyntheticConfig) -> None:
+        self.config = config
+        self.tables: dict[str, list[Record]] = {name: [] for name in TABLE_NAMES}
+        self._logs: dict[int, Record] = {}
+        self._maps: dict[str, Record] = {}
+        self._calib: dict[tuple[int, str], str] = {}
+        self.category_token = {name: self.token("category", name) for name, _ in CATEGORIES}
+        self.attribute_token = {name: self.token("attribute", name) for name in ATTRIBUTES}
+        self.sensor_token = {ch: self.token("sensor", ch) for ch in SENSOR_CHANNELS}
+        self.tables["category"] = [{"token": self.category_token[n], "name": n, "description": d}
+                                   for n, d in CATEGORIES]
+        self.tables["attribute"] = [{"token": self.attribute_token[n], "name": n,
+                                     "description": ATTRIBUTE_DESCRIPTIONS[n]} for n in ATTRIBUTES]
+        self.tables["visibility"] = [{"description": f"visibility of whole object is between {int(lo * 100)} and "
+                                                     f"{min(int(hi * 100), 100)}%", "token": tok, "level": lvl}
+                                     for tok, lvl, lo, hi in VISIBILITY_LEVELS]
+        self.tables["sensor"] = [{"token": self.sensor_token[ch], "channel": ch,
+                                  "modality": "lidar" if ch == LIDAR_CHANNEL else "camera"} for ch in SENSOR_CHANNELS]
+
+    def token(self, kind: str, *ids: object) -> str:
+        key = "|".join([str(self.config.seed), kind, *map(str, ids)])
+        return hashlib.md5(key.encode()).hexdigest()
+
+    # -- per scene -----------------------------------------------------------------------------------
+    def _log(self, world: SceneWorld) -> str:
+        if world.log_index not in self._logs:
+            name = log_name(world, self.config.seed)
+            rec = {"token": self.token("log", world.log_index), "logfile": name, "vehicle": world.rig["vehicle"],
+                   "date_captured": name.split("-synth")[0][len(world.rig["vehicle"]) + 1:],
+                   "location": world.location}
+            self._logs[world.log_index] = rec
+            self.tables["log"].append(rec)
+            m = self._maps.get(world.location)
+            if m is None:
+                tok = self.token("map", world.location)
+                m = {"category": "semantic_prior", "token": tok, "filename": f"maps/{tok}.png", "log_tokens": []}
+                self._maps[world.location] = m
+                self.tables["map"].append(m)
+            m["log_tokens"].append(rec["token"])
+        return self._logs[world.log_index]["token"]
+
+    def _calibrated(self, world: SceneWorld, channel: str) -> str:
+        key = (world.log_index, channel)
+        if key not in self._calib:
+            cal = rig(world.rig["calib_log"])[channel]
+            tok = self.token("calibrated_sensor", world.log_index, channel)
+            w, h = self.config.resolution
+            k = [] if cal.intrinsic is None else [list(map(float, r)) for r in cal.scaled_intrinsic(w, h)]
+            self.tables["calibrated_sensor"].append({
+                "token": tok, "sensor_token": self.sensor_token[channel], "translation": list(cal.translation),
+                "rotation": list(cal.rotation), "camera_intrinsic": k})
+            self._calib[key] = tok
+        return self._calib[key]
+
+    def add_scene(self, world: SceneWorld, timings: list[FrameTiming], annotations: list[FrameAnnotations],
+                  description: str) -> None:
+        log_token = self._log(world)
+        scene_token = self.token("scene", world.index)
+        sample_tokens = [self.token("sample", world.index, k) for k in range(len(timings))]
+        width, height = self.config.resolution
+        for k, (tok, tim) in enumerate(zip(sample_tokens, timings)):
+            self.tables["sample"].append({
+                "token": tok, "timestamp": tim.lidar_us, "prev": sample_tokens[k - 1] if k else "",
+                "next": sample_tokens[k + 1] if k + 1 < len(timings) else "", "scene_token": scene_token})
+        for channel in SENSOR_CHANNELS:
+            calib = self._calibrated(world, channel)
+            sd_tokens = [self.token("sample_data", world.index, k, channel) for k in range(len(timings))]
+            stamps = [tim.lidar_us if channel == LIDAR_CHANNEL else tim.camera_us[channel] for tim in timings]
+            x, y, yaw, pitch, roll = world.ego_pose(np.array([scene_time(world, ts) for ts in stamps]))
+            quats = ego_quaternion(yaw, pitch, roll).tolist()
+            xs, ys = x.tolist(), y.tolist()
+            for k, ts in enumerate(stamps):
+                self.tables["ego_pose"].append({"token": sd_tokens[k], "timestamp": ts, "rotation": quats[k],
+                                                "translation": [xs[k], ys[k], 0.0]})
+                is_cam = channel != LIDAR_CHANNEL
+                self.tables["sample_data"].append({
+                    "token": sd_tokens[k], "sample_token": sample_tokens[k], "ego_pose_token": sd_tokens[k],
+                    "calibrated_sensor_token": calib, "timestamp": ts, "fileformat": "jpg" if is_cam else "pcd",
+                    "is_key_frame": True, "height": height if is_cam else 0, "width": width if is_cam else 0,
+                    "filename": sensor_filename(world, channel, ts, self.config.seed),
+                    "prev": sd_tokens[k - 1] if k else "", "next": sd_tokens[k + 1] if k + 1 < len(timings) else ""})
+        self._annotations(world, sample_tokens, annotations)
+        self.tables["scene"].append({
+            "token": scene_token, "log_token": log_token, "nbr_samples": len(timings),
+            "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1], "name": world.name,
+            "description": description})
+
+    def _annotations(self, world: SceneWorld, sample_tokens: list[str], frames: list[FrameAnnotations]) -> None:
+        chains: dict[int, list[int]] = {}  # actor -> positions of its records, in time order
+        records: list[Record] = []
+        att = self.attribute_token
+        for k, fa in enumerate(frames):
+            sample_token = sample_tokens[k]
+            for actor, tr, size, rot, attr, nl, nr, vis in zip(
+                    fa.actor.tolist(), fa.translation.tolist(), fa.size_wlh.tolist(), fa.rotation.tolist(),
+                    fa.attribute, fa.num_lidar_pts.tolist(), fa.num_radar_pts.tolist(), fa.visibility):
+                chains.setdefault(actor, []).append(len(records))
+                records.append({
+                    "token": self.token("sample_annotation", world.index, k, actor), "sample_token": sample_token,
+                    "instance_token": self.token("instance", world.index, actor), "visibility_token": vis,
+                    "attribute_tokens": [att[attr]] if attr else [], "translation": tr, "size": size,
+                    "rotation": rot, "prev": "", "next": "", "num_lidar_pts": nl, "num_radar_pts": nr})
+        for actor in sorted(chains):
+            pos = chains[actor]
+            for i, p in enumerate(pos):
+                if i:
+                    records[p]["prev"] = records[pos[i - 1]]["token"]
+                if i + 1 < len(pos):
+                    records[p]["next"] = records[pos[i + 1]]["token"]
+            self.tables["instance"].append({
+                "token": self.token("instance", world.index, actor),
+                "category_token": self.category_token[world.actors[actor].category], "nbr_annotations": len(pos),
+                "first_annotation_token": records[pos[0]]["token"], "last_annotation_token": records[pos[-1]]["token"]})
+        self.tables["sample_annotation"].extend(records)
+
+    # -- output --------------------------------------------------------------------------------------
+    def write(self, root: Path, splits: dict[str, list[str]]) -> None:
+        version_dir = root / self.config.version
+        version_dir.mkdir(parents=True, exist_ok=True)
+        for name in TABLE_NAMES:
+            write_records(version_dir / f"{name}.json", self.tables[name])
+        (version_dir / "splits.json").write_text(json.dumps(splits, indent=1) + "\n", encoding="utf-8")
+        (root / "maps").mkdir(exist_ok=True)
+        for m in self.tables["map"]:
+            (root / m["filename"]).write_bytes(MAP_PLACEHOLDER_PNG)
+
+
+def write_records(path: Path, records: list[Record]) -> None:
+    """A JSON list with one record per line."""
+    with open(path, "w", encoding="utf-8") as fh:
+        if not records:
+            fh.write("[]\n")
+            return
+        fh.write("[\n")
+        dumps = json.JSONEncoder(ensure_ascii=True, allow_nan=False).encode
+        fh.write(",\n".join(dumps(r) for r in records))
+        fh.write("\n]\n")
+
+
+def _placeholder_png() -> bytes:
+    """A 16 x 16 black greyscale PNG (the devkit only checks that the map file exists)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    raw = b"".join(b"\x00" + b"\x00" * 16 for _ in range(16))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 16, 16, 8, 0, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
+
+
+MAP_PLACEHOLDER_PNG = _placeholder_png()
