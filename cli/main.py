@@ -23,9 +23,9 @@ app = typer.Typer(
 
 
 def _register_commands() -> None:
-    from polarbevdet_cli import evaluate, prepare_data
+    from polarbevdet_cli import evaluate, make_synthetic, prepare_data
 
-    for module in (prepare_data, evaluate):
+    for module in (prepare_data, evaluate, make_synthetic):
         module.register(app)
 
 
@@ -41,6 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run the CLI; bad input exits with status 2 and a one-line message, without a traceback."""
     try:
         app(args=argv, prog_name="polarbev")  # standalone: usage errors exit 2 by themselves
+    except SystemExit as exc:  # typer/click end every run with SystemExit; return its status instead
+        code = exc.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exc.exit_code

@@ -12,14 +12,16 @@ def register(app: typer.Typer) -> None:
     @app.command("prepare-data")
     def prepare_data(
         dataroot: Optional[Path] = typer.Option(
-            None, "--dataroot", help="nuScenes dataroot (holds <version>/, samples/). Default: the embedded data_samples/."),
+            None, "--dataroot",
+            help="nuScenes dataroot (holds <version>/, samples/). Default: the embedded data_samples/."),
         version: Optional[str] = typer.Option(
             None, "--version", help="version folder, e.g. v1.0-trainval, v1.0-mini. Default: the dataroot's only one."),
         out: Path = typer.Option(..., "--out", help="output folder for infos_<split>.npz and summary.json."),
         splits: Optional[str] = typer.Option(
-            None, "--splits", help="comma-separated split names (default: <version>/splits.json, else the official ones)."),
+            None, "--splits",
+            help="comma-separated split names (default: <version>/splits.json, else the official ones)."),
         split_file: Optional[Path] = typer.Option(
-            None, "--split-file", help='JSON {"name": [scene names]} defining the splits.'),
+            None, "--split-file", help='JSON object: split name -> list of scene names.'),
         tables_only: bool = typer.Option(
             False, "--tables-only", help="do not require sensor files (GT, poses and calibration only)."),
     ) -> None:

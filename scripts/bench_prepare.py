@@ -10,8 +10,8 @@
    generator writes it; otherwise the small writer below (`builtin`) does, naming the scenes after the
    official train/val lists so that the version `v1.0-trainval` resolves the official splits.
 2. Times, each in a fresh process (peak memory = that process's ru_maxrss):
-   - ours: `prepare_data(..., tables_only=True)` = parse the 13 tables + `load_samples` of every scene
-     + `save_infos` per split (the whole of `polarbev prepare-data`);
+   - ours: `prepare_data(..., splits="train,val", tables_only=True)` = parse the 13 tables +
+     `load_samples` of every scene + `save_infos` per split (the whole of `polarbev prepare-data`);
    - ours: `load_infos` of the largest split + rebuilding 2,000 `SampleRecord`s from it;
    - the baseline: `NuScenes(version, dataroot)` of nuscenes-devkit (POLARBEV_DEVKIT_PYTHON or
      /tmp/devkit-venv), i.e. the devkit's table loading alone, before any conversion.
@@ -145,15 +145,15 @@ def make_dataroot(root: Path, generator: str, n_scenes: int, n_samples: int) -> 
         except ImportError:
             generator = "builtin"
     version = "v1.0-synth" if generator == "synthetic" else "v1.0-trainval"
-    marker = root / f".complete-{generator}-{n_scenes}x{n_samples}"
-    if marker.exists():
+    marker = root.parent / f".{root.name}.complete-{generator}-{n_scenes}x{n_samples}"
+    if marker.exists() and (root / version / "sample_annotation.json").is_file():
         return version, generator
     t = time.perf_counter()
     if generator == "synthetic":
         from polarbevdet.data.synthetic import SyntheticConfig, make_synthetic
 
         make_synthetic(root, SyntheticConfig(seed=0, scenes=n_scenes, samples_per_scene=n_samples,
-                                             objects_per_scene=60, tables_only=True, version=version))
+                                             objects_per_scene=120, tables_only=True, version=version))  # ~40 boxes per sample
     else:
         write_builtin(root, version, n_scenes, n_samples)
     marker.write_text(f"{time.perf_counter() - t:.1f} s\n")
@@ -166,15 +166,15 @@ w0, c0 = time.perf_counter(), time.process_time()
 import polarbevdet.data.samples as S
 from polarbevdet.data.prepare import prepare_data
 w1, c1 = time.perf_counter(), time.process_time()
-phases = {"GT: annotations.load_annotations": [0.0, 0.0]}
-real = S.load_annotations
+phases = {"GT: annotations.load_annotations_flat": [0.0, 0.0]}
+real = S.load_annotations_flat
 def timed(*a):
     w, c = time.perf_counter(), time.process_time()
     out = real(*a)
-    phases["GT: annotations.load_annotations"] = [time.perf_counter() - w, time.process_time() - c]
+    phases["GT: annotations.load_annotations_flat"] = [time.perf_counter() - w, time.process_time() - c]
     return out
-S.load_annotations = timed
-summary = prepare_data(sys.argv[1], sys.argv[2], sys.argv[3], tables_only=True)
+S.load_annotations_flat = timed
+summary = prepare_data(sys.argv[1], sys.argv[2], sys.argv[3], splits="train,val", tables_only=True)
 w2, c2 = time.perf_counter(), time.process_time()
 print(json.dumps({"import_s": w1 - w0, "seconds": w2 - w1, "cpu_s": c2 - c1, "phases": phases,
                   "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -221,7 +221,8 @@ def run_json(python: str, code: str, *args: str) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--root", type=Path, default=Path(tempfile.gettempdir()) / "polarbev-bench-trainval")
+    ap.add_argument("--root", type=Path, default=None,
+                    help="dataroot to make or reuse (default: <tmp>/polarbev-bench-<generator>-<scenes>x<samples>)")
     ap.add_argument("--scenes", type=int, default=850)
     ap.add_argument("--samples-per-scene", type=int, default=40)
     ap.add_argument("--generator", choices=["auto", "synthetic", "builtin"], default="auto")
@@ -232,8 +233,19 @@ def main() -> None:
     from rich.table import Table
 
     console = Console(width=150)
-    args.root.mkdir(parents=True, exist_ok=True)
-    version, gen = make_dataroot(args.root, args.generator, args.scenes, args.samples_per_scene)
+    gen = args.generator
+    if gen == "auto":
+        try:
+            import polarbevdet.data.synthetic  # noqa: F401
+
+            gen = "synthetic"
+        except ImportError:
+            gen = "builtin"
+    if args.root is None:
+        args.root = Path(tempfile.gettempdir()) / f"polarbev-bench-{gen}-{args.scenes}x{args.samples_per_scene}"
+    if gen == "builtin":
+        args.root.mkdir(parents=True, exist_ok=True)
+    version, gen = make_dataroot(args.root, gen, args.scenes, args.samples_per_scene)
     size = sum(p.stat().st_size for p in (args.root / version).glob("*.json")) / 2**20
     console.print(f"dataroot {args.root} ({version}, generator {gen}): {size:,.0f} MiB of tables")
 

@@ -142,6 +142,14 @@ def test_malformed_fields(root_a, tmp_path):
                          "table ego_pose", "'translation'", "expected 3 finite numbers")
 
 
+def test_degenerate_annotation(root_a, tmp_path):
+    edit_table(root_a, "sample_annotation", lambda recs: recs[5].__setitem__("rotation", [0, 0, 0, 0]))
+    token = json.loads((root_a / VERSION / "sample_annotation.json").read_text())[5]["token"]
+    out = tmp_path / "out"
+    assert_clean_failure(run_cli("--dataroot", str(root_a), "--out", str(out)), out,
+                         "table sample_annotation", token, "expected finite numbers and a rotation")
+
+
 def test_missing_lidar_key_frame(root_a, tmp_path):
     edit_table(root_a, "sample_data", lambda recs: sd_by_channel(recs, "LIDAR_TOP").__setitem__("is_key_frame", False))
     out = tmp_path / "out"

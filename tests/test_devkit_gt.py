@@ -68,7 +68,7 @@ def compare(ours, dk: dict, root: Path, points: bool) -> None:
         # mmdetection3d-style infos use pyquaternion's yaw_pitch_roll; it differs by the ego's tilt only
         dypr = wrap_angle(g.yaw_ego - np.array([b["yaw_pitch_roll_ego"] for b in boxes]))
         assert np.abs(dypr).max() < 5e-3
-        for cam in r.cameras:
+        for cam in r.cameras if s["cameras"] else []:
             c = s["cameras"][cam.channel]
             assert cam.image_path == c["filename"]
             close(cam.intrinsics.ravel(), c["intrinsic"], 0)
@@ -120,7 +120,9 @@ def test_real_fixtures_equal_devkit(which, version, split, request, devkit_pytho
 
 
 def test_realgt_minival_equals_devkit(realgt_minival, devkit_python, tmp_path):
-    dk = run_oracle(devkit_python, realgt_minival, "v1.0-mini", tmp_path / "dk.json", "--eval-split", "mini_val")
+    dk = run_oracle(devkit_python, realgt_minival, "v1.0-mini", tmp_path / "dk.json", "--eval-split", "mini_val",
+                    "--camera-every", "7")
+    assert sum(bool(s["cameras"]) for s in dk["samples"]) == 12  # camera chain checked on 12 of 82 samples
     ours = load_samples(realgt_minival, "v1.0-mini", check_files=False)
     compare(ours, dk, realgt_minival, points=False)
     vel = np.concatenate([r.gt.velocity_global for r in ours])

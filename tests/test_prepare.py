@@ -256,3 +256,39 @@ def test_version_splits_json_defines_custom_and_nonofficial_names(real_a, tmp_pa
     assert resolve_split_scenes(tables=t) == {"train": ["scene-0061"], "val": []}
     out = prepare_data(root, "v1.0-synth", tmp_path / "o", tables_only=True)
     assert out["splits"]["train"]["samples"] == 1
+
+
+def test_progress_bar(monkeypatch, capsys):
+    from polarbevdet.utils.progress import ProgressSteps, progress
+
+    assert list(progress(range(5), description="quiet")) == [0, 1, 2, 3, 4]  # not a terminal: no bar
+    assert capsys.readouterr().err == ""
+    monkeypatch.setenv("POLARBEV_PROGRESS", "1")
+    assert list(progress(iter(range(300)), total=300, description="items")) == list(range(300))
+    with ProgressSteps(total=10, description="bytes") as p:
+        p.advance(10)
+    err = capsys.readouterr().err
+    assert "items" in err and "300/300" in err and "/s" in err and "bytes" in err
+    gen = progress(range(10), description="early stop")
+    assert next(gen) == 0
+    gen.close()  # breaking out of a loop closes the bar cleanly
+
+
+def test_cli_default_dataroot_is_data_samples(tmp_path, capsys, monkeypatch):
+    """`polarbev prepare-data --out DIR` alone prepares the embedded data_samples/ (its splits.json)."""
+    from polarbevdet.data.prepare import default_dataroot, detect_version
+
+    monkeypatch.delenv("POLARBEV_DATAROOT", raising=False)
+    repo_samples = Path(__file__).resolve().parents[1] / "data_samples"
+    if not any((p / "sample.json").is_file() for p in repo_samples.glob("*")):
+        pytest.skip("data_samples/ has no version folder yet")
+    assert default_dataroot() == repo_samples
+    version = detect_version(repo_samples)
+    assert cli_main(["prepare-data", "--out", str(tmp_path / "o")]) == 0
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    splits = json.loads((repo_samples / version / "splits.json").read_text())
+    assert list(summary["splits"]) == list(splits)
+    assert all(v["samples"] > 0 for v in summary["splits"].values())
+    assert "car" in capsys.readouterr().out
+    monkeypatch.setenv("POLARBEV_DATAROOT", str(tmp_path / "elsewhere"))
+    assert default_dataroot() == tmp_path / "elsewhere"

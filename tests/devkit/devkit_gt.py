@@ -1,6 +1,7 @@
 """Oracle: the official nuscenes-devkit's per-sample GT and geometry, as JSON (runs in the devkit venv).
 
     python devkit_gt.py --dataroot D --version V --out OUT.json [--scenes a,b] [--eval-split NAME] [--points]
+                        [--no-cameras | --camera-every N]
 
 Written for tests/test_devkit_gt.py; it only uses devkit calls (no polarbevdet import):
 - per sample (sample-table order, the chosen scenes): for every annotation of `sample['anns']` that
@@ -44,6 +45,7 @@ def main() -> None:
     ap.add_argument("--eval-split", default="")
     ap.add_argument("--points", action="store_true")
     ap.add_argument("--no-cameras", action="store_true")
+    ap.add_argument("--camera-every", type=int, default=1, help="camera details for every N-th sample only")
     args = ap.parse_args()
 
     nusc = NuScenes(version=args.version, dataroot=args.dataroot, verbose=False)
@@ -54,6 +56,7 @@ def main() -> None:
         scene = nusc.get("scene", sample["scene_token"])
         if scenes and scene["name"] not in scenes:
             continue
+        with_cameras = not args.no_cameras and len(out["samples"]) % args.camera_every == 0
         lidar_sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
         pose = nusc.get("ego_pose", lidar_sd["ego_pose_token"])
         boxes = []
@@ -84,7 +87,7 @@ def main() -> None:
         rec = {"token": sample["token"], "scene_name": scene["name"], "timestamp": sample["timestamp"],
                "prev": sample["prev"], "next": sample["next"], "lidar_path": lidar_sd["filename"],
                "ego_translation": floats(pose["translation"]), "boxes": boxes, "cameras": {}}
-        if not args.no_cameras:
+        if with_cameras:
             for cam in CAMERAS:
                 if cam not in sample["data"]:
                     continue

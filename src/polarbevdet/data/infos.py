@@ -149,7 +149,8 @@ def _columns(samples: Sequence[SampleRecord]) -> tuple[dict[str, np.ndarray], di
 
     a["box_center_ego"], a["box_size_lwh"] = cat("center_ego", (3,), "f8"), cat("size_lwh", (3,), "f8")
     a["box_yaw_ego"], a["box_velocity_ego"] = cat("yaw_ego", (), "f8"), cat("velocity_ego", (2,), "f8")
-    a["box_center_global"], a["box_rotation_global"] = cat("center_global", (3,), "f8"), cat("rotation_global", (4,), "f8")
+    a["box_center_global"] = cat("center_global", (3,), "f8")
+    a["box_rotation_global"] = cat("rotation_global", (4,), "f8")
     a["box_velocity_global"], a["box_label"] = cat("velocity_global", (2,), "f8"), cat("labels", (), "i2")
     a["box_num_lidar_pts"], a["box_num_radar_pts"] = cat("num_lidar_pts", (), "i4"), cat("num_radar_pts", (), "i4")
     flat = lambda name: list(chain.from_iterable(getattr(g, name) for g in gts))  # noqa: E731
@@ -341,7 +342,8 @@ def _check(path: Path, index: Any, arrays: dict[str, np.ndarray]) -> dict[str, A
         arr = arrays.get(name)
         if arr is None:
             raise UserError(f"{path}: info file has no array {name!r}; re-run prepare-data")
-        ok = arr.shape == (lead[axis], *tail) and (arr.dtype.kind == "S" if kind == "S" else arr.dtype == np.dtype(kind))
+        dtype_ok = arr.dtype.kind == "S" if kind == "S" else arr.dtype == np.dtype(kind)
+        ok = arr.shape == (lead[axis], *tail) and dtype_ok
         if not ok:
             raise UserError(f"{path}: array {name!r} has shape {arr.shape} dtype {arr.dtype}; expected "
                             f"{(lead[axis], *tail)} {kind}")

@@ -78,11 +78,11 @@ def count_boxes(samples: Sequence[SampleRecord]) -> dict[str, int]:
 
 def load_tables_with_progress(tables: NuScenesTables) -> NuScenesTables:
     """Parse and index all 13 tables, with a bar weighted by file size (JSON parsing dominates)."""
-    sizes = {n: (tables.table_dir / f"{n}.json").stat().st_size for n in TABLE_NAMES}
-    with ProgressSteps(total=sum(sizes.values()), description="reading tables (bytes)") as bar:
-        for n in sorted(TABLE_NAMES, key=sizes.get):
+    mib = {n: (tables.table_dir / f"{n}.json").stat().st_size / 2**20 for n in TABLE_NAMES}
+    with ProgressSteps(total=max(1, round(sum(mib.values()))), description="reading tables (MiB)") as bar:
+        for n in sorted(TABLE_NAMES, key=mib.get):
             tables.index(n)
-            bar.advance(sizes[n])
+            bar.advance(mib[n])
     return tables
 
 

@@ -24,12 +24,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from polarbevdet.data.annotations import load_annotations
+from polarbevdet.data.annotations import load_annotations_flat
 from polarbevdet.data.classes import CAMERA_CHANNELS, CLASS_INDEX, LIDAR_CHANNEL
 from polarbevdet.data.records import CameraRecord, GTBoxes, LidarRecord, SampleRecord
 from polarbevdet.data.tables import NuScenesTables, check_relative_name, gc_paused
 from polarbevdet.errors import UserError
 from polarbevdet.geometry.transforms import quat_to_matrix
+from polarbevdet.utils.progress import ProgressSteps
 
 SENSOR_SLOTS: tuple[str, ...] = (LIDAR_CHANNEL, *CAMERA_CHANNELS)  # slot 0 = lidar, 1..6 = cameras
 _SLOT = {ch: i for i, ch in enumerate(SENSOR_SLOTS)}
@@ -83,8 +84,9 @@ class _Selection:
 
 
 def _select(tables: NuScenesTables, scenes: Sequence[str] | None) -> _Selection:
+    for name in ("scene", "sample", "sensor", "calibrated_sensor", "sample_data", "ego_pose"):
+        tables.index(name)  # every record a dict with a unique token (free when prepare-data indexed them)
     scene_tab = tables.table("scene")
-    tables.index("scene")
     name_of: dict[str, str] = {s["token"]: tables.field("scene", s, "name") for s in scene_tab}
     if scenes is None:
         wanted = set(name_of)
@@ -102,12 +104,12 @@ def _select(tables: NuScenesTables, scenes: Sequence[str] | None) -> _Selection:
     sample_recs, scene_names = [], []
     for rec in tables.table("sample"):
         stok = tables.field("sample", rec, "scene_token")
-        if stok not in name_of:
+        if type(stok) is not str or stok not in name_of:
             tables.follow("sample", rec, "scene_token", "scene")  # dangling -> one-line error
         if stok in wanted:
             for f in ("prev", "next"):
                 ref = tables.field("sample", rec, f)
-                if ref != "" and ref not in sample_index:
+                if ref != "" and (type(ref) is not str or ref not in sample_index):
                     tables.follow("sample", rec, f, "sample")
             ts = tables.field("sample", rec, "timestamp")
             if not isinstance(ts, int) or isinstance(ts, bool):
@@ -120,9 +122,10 @@ def _select(tables: NuScenesTables, scenes: Sequence[str] | None) -> _Selection:
     cs_slot: dict[str, int | None] = {}
     for cs in tables.table("calibrated_sensor"):
         st = tables.field("calibrated_sensor", cs, "sensor_token")
-        if st not in sensor_channel:
+        if type(st) is not str or st not in sensor_channel:
             tables.follow("calibrated_sensor", cs, "sensor_token", "sensor")
-        cs_slot[cs["token"]] = _SLOT.get(sensor_channel[st])
+        channel = sensor_channel[st]
+        cs_slot[cs["token"]] = _SLOT.get(channel) if type(channel) is str else None
 
     row_of = {rec["token"]: i for i, rec in enumerate(sample_recs)}
     picked: list[dict | None] = [None] * (len(sample_recs) * _NUM_SLOTS)
@@ -136,6 +139,9 @@ def _select(tables: NuScenesTables, scenes: Sequence[str] | None) -> _Selection:
             for f in ("is_key_frame", "sample_token", "calibrated_sensor_token"):
                 tables.field("sample_data", sd, f)
             raise
+        if type(st) is not str or type(cst) is not str:
+            tables.follow("sample_data", sd, "sample_token" if type(st) is not str else "calibrated_sensor_token",
+                          "sample" if type(st) is not str else "calibrated_sensor")
         row = row_of.get(st)
         if row is None:
             if st not in sample_index:
@@ -151,40 +157,42 @@ def _select(tables: NuScenesTables, scenes: Sequence[str] | None) -> _Selection:
 
 def _gt_boxes(tables: NuScenesTables, tokens: list[str], key_global_T_ego: np.ndarray) -> list[GTBoxes]:
     """GT of each sample in its key-frame ego frame (vectorised over all boxes of all samples)."""
-    anns = load_annotations(tables, tokens)
-    per = [anns[t] for t in tokens]
-    counts = np.array([len(a) for a in per], dtype=np.int64)
+    fa = load_annotations_flat(tables, tokens)  # sample-major; `tokens` are unique, so fa.sample_tokens == tokens
+    counts = np.bincount(fa.sample, minlength=len(tokens)).astype(np.int64)
     bounds = np.concatenate([[0], np.cumsum(counts)])
-    cat = lambda name, w: (np.concatenate([getattr(a, name) for a in per]).reshape(-1, w)  # noqa: E731
-                           if per else np.zeros((0, w)))
-    trans, size_wlh, rot, vel = cat("translation", 3), cat("size_wlh", 3), cat("rotation", 4), cat("velocity", 2)
-    n_lidar = np.concatenate([a.num_lidar_pts for a in per]).astype(np.int64) if per else np.zeros(0, np.int64)
-    n_radar = np.concatenate([a.num_radar_pts for a in per]).astype(np.int64) if per else np.zeros(0, np.int64)
+    trans = fa.translation.reshape(-1, 3)
+    size_wlh, rot, vel = fa.size_wlh.reshape(-1, 3), fa.rotation.reshape(-1, 4), fa.velocity.reshape(-1, 2)
+    n_lidar, n_radar = fa.num_lidar_pts.astype(np.int64), fa.num_radar_pts.astype(np.int64)
 
+    norm = np.linalg.norm(rot, axis=1)
+    if (norm < 1e-9).any() or not (np.isfinite(trans).all() and np.isfinite(size_wlh).all()):
+        i = int(np.flatnonzero((norm < 1e-9) | ~np.isfinite(trans).all(1) | ~np.isfinite(size_wlh).all(1))[0])
+        tok = fa.tokens[i]
+        raise UserError(f"table sample_annotation: record {tok}: translation {trans[i].tolist()}, size "
+                        f"{size_wlh[i].tolist()}, rotation {rot[i].tolist()}: expected finite numbers and a rotation")
     box_sample = np.repeat(np.arange(len(tokens)), counts)  # M
-    pose = key_global_T_ego[box_sample]  # M, 4, 4
-    r_t = np.swapaxes(pose[:, :3, :3], 1, 2)  # M, 3, 3  ego_R_global
-    center_ego = np.einsum("mij,mj->mi", r_t, trans - pose[:, :3, 3])  # M, 3
+    r_t = np.swapaxes(key_global_T_ego[:, :3, :3], 1, 2)[box_sample]  # M, 3, 3  ego_R_global
+    center_ego = np.einsum("mij,mj->mi", r_t, trans - key_global_T_ego[box_sample, :3, 3])  # M, 3
     x_axis = quat_to_matrix(rot)[:, :, 0] if len(rot) else np.zeros((0, 3))  # M, 3  box +x in global
     x_ego = np.einsum("mij,mj->mi", r_t, x_axis)  # M, 3
     yaw_ego = np.arctan2(x_ego[:, 1], x_ego[:, 0])  # M
     vel3 = np.concatenate([vel, np.zeros((len(vel), 1))], axis=1)  # M, 3
     vel_ego = np.einsum("mij,mj->mi", r_t, vel3)[:, :2]  # M, 2  rotated, not translated
     size_lwh = size_wlh[:, [1, 0, 2]]  # M, 3
-    names = [n for a in per for n in a.detection_names]
-    labels = np.array([CLASS_INDEX[n] for n in names], dtype=np.int64)
+    labels = np.fromiter(map(CLASS_INDEX.__getitem__, fa.detection_names), dtype=np.int64,
+                         count=len(fa.detection_names))
 
     for arr in (center_ego, size_lwh, yaw_ego, vel_ego, trans, rot, vel, labels, n_lidar, n_radar):
         arr.flags.writeable = False
     out = []
-    for s, a in enumerate(per):
+    for s in range(len(tokens)):
         lo, hi = int(bounds[s]), int(bounds[s + 1])
         out.append(GTBoxes(
             center_ego=center_ego[lo:hi], size_lwh=size_lwh[lo:hi], yaw_ego=yaw_ego[lo:hi],
             velocity_ego=vel_ego[lo:hi], center_global=trans[lo:hi], rotation_global=rot[lo:hi],
-            velocity_global=vel[lo:hi], labels=labels[lo:hi], attributes=list(a.attribute_names),
-            num_lidar_pts=n_lidar[lo:hi], num_radar_pts=n_radar[lo:hi], visibility=list(a.visibility_tokens),
-            instance_tokens=list(a.instance_tokens), annotation_tokens=list(a.tokens),
+            velocity_global=vel[lo:hi], labels=labels[lo:hi], attributes=fa.attribute_names[lo:hi],
+            num_lidar_pts=n_lidar[lo:hi], num_radar_pts=n_radar[lo:hi], visibility=fa.visibility_tokens[lo:hi],
+            instance_tokens=fa.instance_tokens[lo:hi], annotation_tokens=fa.tokens[lo:hi],
         ))
     return out
 
@@ -236,15 +244,17 @@ def load_samples(
     lists the cameras present, in CAMERA_CHANNELS order. With `check_files`, sensor files the tables name
     but the disk lacks are a `UserError` listing the first few. `tables` reuses already parsed tables.
     """
-    with gc_paused():  # millions of acyclic records: the cyclic collector would only rescan them
-        return _load_samples(dataroot, version, scenes, check_files, tables)
+    with gc_paused(), ProgressSteps(total=5, description="building samples (stages)") as bar:
+        # millions of acyclic records: the cyclic collector would only rescan them
+        return _load_samples(dataroot, version, scenes, check_files, tables, bar)
 
 
-def _load_samples(dataroot, version, scenes, check_files, tables) -> list[SampleRecord]:
+def _load_samples(dataroot, version, scenes, check_files, tables, bar: ProgressSteps) -> list[SampleRecord]:
     if tables is None:
         tables = NuScenesTables(dataroot, version)
     root = tables.dataroot
     sel = _select(tables, scenes)
+    bar.advance()
     n = len(sel.sample_recs)
 
     # Gather the picked sample_data with their calibration and ego pose.
@@ -307,16 +317,19 @@ def _load_samples(dataroot, version, scenes, check_files, tables) -> list[Sample
             raise UserError("table calibrated_sensor: field 'camera_intrinsic' holds non-numbers")
         intr_u[cam_u] = arr
 
+    bar.advance()
     if check_files:
         missing = [nm for nm in names if not os.path.isfile(os.path.join(root, nm))]
         if missing:
             raise _missing_files_error(root, missing, len(names))
+    bar.advance()
 
     # Key-frame ego pose per sample = that of its LIDAR_TOP record (the first of each row).
     starts = np.searchsorted(np.asarray(slots, dtype=np.int64) // _NUM_SLOTS, np.arange(n + 1))
     key_pose = global_T_ego[starts[:-1]] if n else np.zeros((0, 4, 4))
     tokens = [r["token"] for r in sel.sample_recs]
     gts = _gt_boxes(tables, tokens, key_pose)
+    bar.advance()
 
     for arr in (ego_T_sensor_u, intr_u, global_T_ego):
         arr.flags.writeable = False  # records share these views (one calibration serves a whole scene)
@@ -337,4 +350,5 @@ def _load_samples(dataroot, version, scenes, check_files, tables) -> list[Sample
         out.append(SampleRecord(token=rec["token"], scene_token=rec["scene_token"], scene_name=sel.scene_names[row],
                                 timestamp=rec["timestamp"], prev=rec["prev"], next=rec["next"], lidar=lidar,
                                 cameras=cams, gt=gts[row]))
+    bar.advance()
     return out
