@@ -33,7 +33,8 @@ def test_paper_preset_numbers():
     cart = get_preset("paper-r50-cartesian")
     g = cart.grid.build()
     assert isinstance(g, CartesianGrid) and g.shape == (128, 128) and not cart.grid.circular
-    assert config_to_dict(cart) | {"name": "x", "grid": {}} == config_to_dict(get_preset("paper-r50-polar")) | {"name": "x", "grid": {}}
+    same = {"name": "x", "grid": {}}  # the twin differs only in its name and grid
+    assert config_to_dict(cart) | same == config_to_dict(get_preset("paper-r50-polar")) | same
 
 
 def test_tiny_presets_are_small():

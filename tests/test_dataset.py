@@ -40,7 +40,8 @@ def test_test_mode_item(real_a, records):
     np.testing.assert_allclose(item.post_T_img.numpy(), np.broadcast_to(image_aug_matrix(test_aug), (6, 3, 3)))
     # the image is the test-time warp, normalised
     raw = read_image_rgb(real_a / rec.cameras[3].image_path)
-    expect = (warp_image(raw, test_aug).astype(np.float32) - np.array(cfg.data.mean, np.float32)) / np.array(cfg.data.std, np.float32)
+    mean, std = np.array(cfg.data.mean, np.float32), np.array(cfg.data.std, np.float32)
+    expect = (warp_image(raw, test_aug).astype(np.float32) - mean) / std
     np.testing.assert_allclose(item.images[3].permute(1, 2, 0).numpy(), expect, atol=1e-5)
     # no BDA: the BEV frame is the key ego shifted by the mean camera position
     keyego_T_cams = np.stack([c.keyego_T_cam(rec.global_T_ego) for c in rec.cameras])

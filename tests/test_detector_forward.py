@@ -178,7 +178,7 @@ def test_every_preset_builds(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper-r50-polar", "paper-r50-cartesian"])
 def test_paper_forward_on_real_fixture(name, real_a, real_records):
-    """One full forward (batch 1) of the paper presets on CPU: ~15 s each on a loaded 2-core machine."""
+    """One full forward (batch 1) of the paper presets on CPU: 15-40 s each on a loaded 2-core machine."""
     cfg = get_preset(name)
     model = build_model(cfg).eval()
     batch = _batch(real_records, real_a, cfg, train=False)

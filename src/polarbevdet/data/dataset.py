@@ -165,7 +165,7 @@ class DetectionDataset(torch.utils.data.Dataset):
             gt_labels=torch.from_numpy(labels),
             depth_target=depth,
             ego_T_bev=torch.from_numpy(np.linalg.inv(bev_T_ego)),
-            global_T_ego=torch.from_numpy(np.asarray(rec.global_T_ego, dtype=np.float64)),
+            global_T_ego=torch.from_numpy(np.array(rec.global_T_ego, dtype=np.float64)),  # copy: read-only views
             sample_token=rec.token,
             scene_token=rec.scene_token,
         )

@@ -7,7 +7,8 @@ global_T_ego, at the camera timestamp) -> camera (inverse of ego_T_cam), are pro
 the minimum depth (camera z, metres) of the points that fall into it; 0 marks a cell without a point.
 Cells use the pixel convention of `polarbevdet.model.frustum` (integer pixel coordinates are pixel
 centres): cell (r, c) covers [c·s - ½, (c+1)·s - ½) x [r·s - ½, (r+1)·s - ½), the same rule as
-`frustum.pixel_to_feature_cell`, so target cells and frustum columns agree. Points outside `depth_range` are dropped before the minimum, as BEVDet.
+`frustum.pixel_to_feature_cell`, so target cells and frustum columns agree. Points outside
+`depth_range` are dropped before the minimum, as BEVDet.
 
 The one-hot bin targets and the loss are torch code in `polarbevdet.model.depth_net`.
 """

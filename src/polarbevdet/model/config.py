@@ -335,7 +335,8 @@ def _parse_value(tp: Any, value: Any, key: str) -> Any:
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
-        if type(None) in args and (value is None or (isinstance(value, str) and value.strip().lower() in ("none", "null", ""))):
+        is_none = value is None or (isinstance(value, str) and value.strip().lower() in ("none", "null", ""))
+        if type(None) in args and is_none:
             return None
         rest = [a for a in args if a is not type(None)]
         if len(rest) == 1:
