@@ -67,7 +67,7 @@ def test_gt_through_targets_scores_at_copied_gt_ceiling(which, grid, request, tm
     # a non-trivial BEV frame: camera-centre origin, BDA rotation, scale and flip (undone by ego_T_bev)
     bev_T_ego = bev_T_ego_matrix(BDAParams(rot_deg=17.0, scale=0.97, flip_dx=True), camera_center(keyego_T_cams))
     boxes_bev = torch.from_numpy(transform_boxes(ego_boxes(rec, vel_global), bev_T_ego)).float()
-    labels = torch.from_numpy(gt.labels)
+    labels = torch.from_numpy(gt.labels.copy())  # the record arrays are read-only views
     head = CenterHead(in_channels=8, grid=grid)
     t, logits, n_cells, maps = perfect_maps(head, boxes_bev, labels)
     det = head.decode(maps, nms=False, score_threshold=0.5)[0]
@@ -159,7 +159,7 @@ def test_2d_targets_enclose_the_objects_in_the_real_images(real_a, tmp_path):
     ego_T_cams = np.stack([c.keyego_T_cam(rec.global_T_ego) for c in rec.cameras])  # BEV = key ego here
     ks = np.stack([c.intrinsics for c in rec.cameras])
     size = (900, 1600)
-    tg = project_boxes(torch.from_numpy(boxes), torch.from_numpy(gt.labels), bev_T_cam=torch.from_numpy(ego_T_cams),
+    tg = project_boxes(torch.from_numpy(boxes), torch.from_numpy(gt.labels.copy()), bev_T_cam=torch.from_numpy(ego_T_cams),
                        pix_T_cam=torch.from_numpy(ks), post_T_img=torch.eye(3, dtype=torch.float64).expand(6, 3, 3),
                        image_size=size)
 
@@ -180,7 +180,7 @@ def test_2d_targets_enclose_the_objects_in_the_real_images(real_a, tmp_path):
     gt_of_ann = np.array([to_gt.get(a["token"], -1) for a in anns])
     devkit = {"CAM_FRONT_LEFT": 2, "CAM_FRONT": 48, "CAM_FRONT_RIGHT": 18, "CAM_BACK_LEFT": 2, "CAM_BACK": 10,
               "CAM_BACK_RIGHT": 5}
-    loose = project_boxes(torch.from_numpy(boxes), torch.from_numpy(gt.labels),
+    loose = project_boxes(torch.from_numpy(boxes), torch.from_numpy(gt.labels.copy()),
                           bev_T_cam=torch.from_numpy(ego_T_cams), pix_T_cam=torch.from_numpy(ks),
                           post_T_img=torch.eye(3, dtype=torch.float64).expand(6, 3, 3), image_size=size, min_size=0.0)
     for n, cam in enumerate(rec.cameras):

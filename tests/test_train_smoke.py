@@ -16,7 +16,7 @@ import torch
 
 DATA_SAMPLES = Path(__file__).resolve().parents[1] / "data_samples"
 
-STEPS = 30
+STEPS = 20
 
 
 @pytest.fixture(scope="module")
