@@ -24,7 +24,8 @@ class SyntheticConfig:
                         num_lidar_pts and visibility are then analytic estimates (no ray casting).
     version:            name of the version folder (the `version` argument of NuScenes()).
     val_fraction:       fraction of scenes (the last ones) in the `val` split; at least one when scenes >= 2.
-    workers:            processes that render samples (0 = in-process); output does not depend on it.
+    workers:            worker processes (0 = in-process, -1 = one per core, in-process for small jobs);
+                        the output does not depend on it.
     jpeg_quality:       Pillow JPEG quality of the camera images.
     lidar_azimuth_steps: LiDAR firings per revolution and beam (real HDL-32E in nuScenes: 1084).
     lidar_max_range:    metres; returns farther away are dropped.
@@ -34,12 +35,12 @@ class SyntheticConfig:
     seed: int = 0
     scenes: int = 4
     samples_per_scene: int = 10
-    objects_per_scene: int = 60
+    objects_per_scene: int = 80
     resolution: tuple[int, int] = (800, 450)
     tables_only: bool = False
     version: str = "v1.0-synth"
     val_fraction: float = 0.25
-    workers: int = 0
+    workers: int = -1
     jpeg_quality: int = 88
     lidar_azimuth_steps: int = 1084
     lidar_max_range: float = 80.0
@@ -63,8 +64,8 @@ class SyntheticConfig:
             raise bad("samples_per_scene", "an integer in [1, 1000]")
         if not 0 <= self.objects_per_scene <= 500:
             raise bad("objects_per_scene", "an integer in [0, 500]")
-        if not 0 <= self.workers <= 64:
-            raise bad("workers", "an integer in [0, 64]")
+        if not -1 <= self.workers <= 64:
+            raise bad("workers", "an integer in [-1, 64] (-1 = one per core)")
         if not 1 <= self.jpeg_quality <= 100:
             raise bad("jpeg_quality", "an integer in [1, 100]")
         if not 64 <= self.lidar_azimuth_steps <= 8192:

@@ -118,6 +118,19 @@ def box_points_inside(points_global: np.ndarray, center: np.ndarray, wlh: np.nda
     return (np.abs(x) <= l / 2) & (np.abs(y) <= w / 2) & (np.abs(rel[:, 2]) <= h / 2)
 
 
+def count_points_in_boxes(points_global: np.ndarray, center: np.ndarray, wlh: np.ndarray,
+                          yaw: np.ndarray) -> np.ndarray:
+    """Points inside each closed box (N,); a square around each box preselects the points to test."""
+    out = np.zeros(center.shape[0], np.int64)
+    px, py = points_global[:, 0], points_global[:, 1]
+    radius = 0.5 * np.hypot(wlh[:, 0], wlh[:, 1]) + 1e-3
+    for j in range(center.shape[0]):
+        cand = np.flatnonzero((np.abs(px - center[j, 0]) <= radius[j]) & (np.abs(py - center[j, 1]) <= radius[j]))
+        if cand.size:
+            out[j] = int(box_points_inside(points_global[cand], center[j], wlh[j], float(yaw[j])).sum())
+    return out
+
+
 def annotations_at(world: SceneWorld, timing: FrameTiming, config: SyntheticConfig, *,
                    points_global: np.ndarray | None, visible: dict[int, float] | None,
                    estimates: tuple[np.ndarray, np.ndarray] | None = None) -> FrameAnnotations:
@@ -137,8 +150,7 @@ def annotations_at(world: SceneWorld, timing: FrameTiming, config: SyntheticConf
     wlh = np.round(world.actor_sizes[idx], 3) if idx.size else np.zeros((0, 3))
     yaw_i = yaw[idx]
     if points_global is not None:
-        n_lidar = np.array([int(box_points_inside(points_global, center[j], wlh[j], float(yaw_i[j])).sum())
-                            for j in range(idx.size)], np.int64)
+        n_lidar = count_points_in_boxes(points_global, center, wlh, yaw_i)
         vis = visible or {}
         frac = np.array([float(vis.get(int(i), 0.0)) for i in idx])
     else:
@@ -156,13 +168,13 @@ def annotations_at(world: SceneWorld, timing: FrameTiming, config: SyntheticConf
 
 
 def keep_seen_tracks(frames: list[FrameAnnotations]) -> list[FrameAnnotations]:
-    """Keep each object's annotations from the first to the last key frame in which it is seen (LiDAR
-    points or visible pixels), as nuScenes annotators only label what the sensors show, interpolating
-    through short occlusions; objects never seen get no annotations (and no instance)."""
+    """Keep each object's annotations from the first to the last key frame in which the LiDAR sees it, as
+    nuScenes annotators label objects in the point cloud and interpolate through short occlusions (which
+    leaves some boxes with 0 points); objects never hit get no annotations (and no instance)."""
     first: dict[int, int] = {}
     last: dict[int, int] = {}
     for k, fa in enumerate(frames):
-        seen = fa.actor[(fa.num_lidar_pts > 0) | (fa.visible_fraction > 0)]
+        seen = fa.actor[fa.num_lidar_pts > 0]
         for a in seen.tolist():
             first.setdefault(a, k)
             last[a] = k

@@ -14,7 +14,7 @@ import multiprocessing as mp
 import os
 import time
 from collections import Counter
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Iterator
 
@@ -23,10 +23,10 @@ import numpy as np
 from polarbevdet.data.classes import CAMERA_CHANNELS, CATEGORY_TO_DETECTION, DETECTION_CLASSES, LIDAR_CHANNEL
 from polarbevdet.data.synthetic.config import SyntheticConfig
 from polarbevdet.data.synthetic.estimate import estimate_counts
-from polarbevdet.data.synthetic.frames import (FrameAnnotations, FrameTiming, annotations_at, global_T_ego, global_T_sensor,
-                                               keep_seen_tracks, scene_time, scene_timing)
+from polarbevdet.data.synthetic.frames import (FrameAnnotations, FrameTiming, annotations_at, global_T_ego,
+                                               global_T_sensor, keep_seen_tracks, scene_time, scene_timing)
 from polarbevdet.data.synthetic.world import SceneWorld, build_scene
-from polarbevdet.data.synthetic.writer import TableWriter, sensor_filename
+from polarbevdet.data.synthetic.writer import TableStream, TableWriter, sensor_filename
 from polarbevdet.errors import UserError
 from polarbevdet.utils.atomic import atomic_directory
 
@@ -99,6 +99,7 @@ _CACHE: dict = {}
 
 
 def _render_task(task: tuple) -> tuple[int, list[tuple[int, FrameAnnotations]]]:
+    """Render some key frames of one scene (files are written by the worker)."""
     config, scene_index, samples, root = task
     from polarbevdet.data.synthetic.render import Renderer
 
@@ -110,35 +111,63 @@ def _render_task(task: tuple) -> tuple[int, list[tuple[int, FrameAnnotations]]]:
     return scene_index, [(k, render_sample(world, renderer, timings[k], config, Path(root))[0]) for k in samples]
 
 
-def _tasks(config: SyntheticConfig, root: Path, workers: int) -> list[tuple]:
-    n = config.samples_per_scene
-    chunk = max(2, min(10, math.ceil(n / max(workers, 1))))
-    return [(config, s, list(range(i, min(i + chunk, n))), str(root)) for s in range(config.scenes)
-            for i in range(0, n, chunk)]
+def scene_tables(config: SyntheticConfig, scene_index: int, frames: list[FrameAnnotations] | None) -> tuple:
+    """The encoded per-scene table chunks, global records, scene name and class counts of one scene.
+
+    `frames` are the rendered annotations; None computes analytic ones (tables only).
+    """
+    world = build_scene(config, scene_index, geometry=False)
+    timings = scene_timing(world, config.samples_per_scene, config.seed)
+    if frames is None:
+        frames = tables_only_annotations(world, timings, config)
+    frames = keep_seen_tracks(frames)
+    writer = TableWriter(config)
+    writer.add_scene(world, timings, frames, _describe(world))
+    chunks, globs = writer.take_scene_chunks()
+    stats: Counter = Counter()
+    for fa in frames:
+        for actor in fa.actor.tolist():
+            stats[CATEGORY_TO_DETECTION.get(world.actors[actor].category, "other")] += 1
+    return scene_index, chunks, globs, world.name, stats
 
 
-def _scene_results(config: SyntheticConfig, root: Path, workers: int) -> Iterator[tuple[int, list]]:
-    """(scene index, annotations per key frame) in scene order, rendering with `workers` processes."""
-    tasks = _tasks(config, root, workers)
-    pending: dict[int, dict[int, list]] = {}
+def _tables_task(task: tuple) -> list[tuple]:
+    config, scenes = task
+    return [scene_tables(config, i, None) for i in scenes]
+
+
+def _pool(workers: int):
+    """Worker processes (forked where possible: cheap; created before any progress-bar thread starts)."""
     if workers <= 1:
-        results = map(_render_task, tasks)
-        pool = None
-    else:
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        pool = ctx.Pool(workers)
-        results = pool.imap(_render_task, tasks)
-    try:
-        for scene_index, items in results:
-            got = pending.setdefault(scene_index, {})
-            got.update(items)
-            if len(got) == config.samples_per_scene:
-                yield scene_index, [got[k] for k in range(config.samples_per_scene)]
-                del pending[scene_index]
-    finally:
-        if pool is not None:
-            pool.terminate()
-            pool.join()
+        return None
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    return ctx.Pool(workers)
+
+
+def _rendered_scenes(config: SyntheticConfig, root: Path, pool, workers: int) -> Iterator[tuple]:
+    """Per scene in order: (scene index, chunks, globals, name, stats), rendering in `pool` (or in-process)."""
+    n = config.samples_per_scene
+    # whole scenes per task when there are enough of them (each worker builds a world once), else split
+    splits = 1 if config.scenes >= 2 * workers else math.ceil(2 * workers / config.scenes)
+    chunk = max(1, math.ceil(n / splits))
+    tasks = [(config, s, list(range(i, min(i + chunk, n))), str(root)) for s in range(config.scenes)
+             for i in range(0, n, chunk)]
+    results = pool.imap(_render_task, tasks) if pool is not None else map(_render_task, tasks)
+    pending: dict[int, dict[int, FrameAnnotations]] = {}
+    for scene_index, items in results:
+        got = pending.setdefault(scene_index, {})
+        got.update(items)
+        if len(got) == n:
+            yield scene_tables(config, scene_index, [got[k] for k in range(n)])
+            del pending[scene_index]
+
+
+def _table_scenes(config: SyntheticConfig, pool) -> Iterator[tuple]:
+    groups = [list(range(i, min(i + 4, config.scenes))) for i in range(0, config.scenes, 4)]
+    tasks = [(config, g) for g in groups]
+    results = pool.imap(_tables_task, tasks) if pool is not None else map(_tables_task, tasks)
+    for group in results:
+        yield from group
 
 
 # -- orchestration -----------------------------------------------------------------------------------
@@ -181,54 +210,119 @@ def make_synthetic(out_dir: str | os.PathLike, config: SyntheticConfig = Synthet
     config = config.validated()
     out_dir = Path(out_dir)
     _check_out_dir(out_dir)
-    workers = config.workers
-    t0 = time.perf_counter()
     n_total = config.scenes * config.samples_per_scene
+    workers = config.workers if config.workers >= 0 else min(os.cpu_count() or 1, 8)
+    if config.workers < 0 and (n_total < 16 if not config.tables_only else config.scenes < 8):
+        workers = 0  # small jobs: a pool costs more than it saves
+    t0 = time.perf_counter()
     stats: Counter = Counter()
-    with atomic_directory(out_dir) as tmp, _Progress(progress, n_total, config.tables_only) as bar:
-        if not config.tables_only:
-            for ch in (*CAMERA_CHANNELS, LIDAR_CHANNEL):
-                (tmp / "samples" / ch).mkdir(parents=True, exist_ok=True)
-        writer = TableWriter(config)
-        names = []
-        if config.tables_only:
-            source = ((i, None) for i in range(config.scenes))
-        else:
-            source = _scene_results(config, tmp, workers)
-        for scene_index, anns in source:
-            world = build_scene(config, scene_index, geometry=False)
-            timings = scene_timing(world, config.samples_per_scene, config.seed)
-            if anns is None:
-                anns = tables_only_annotations(world, timings, config)
-            anns = keep_seen_tracks(anns)
-            writer.add_scene(world, timings, anns, _describe(world))
-            names.append(world.name)
-            for frame in anns:
-                for actor in frame.actor.tolist():
-                    stats[CATEGORY_TO_DETECTION.get(world.actors[actor].category, "other")] += 1
-            bar.advance(config.samples_per_scene)
-        splits = splits_for(config, names)
-        writer.write(tmp, splits)
-        provenance = {"generator": "polarbevdet make-synthetic", "format_version": FORMAT_VERSION,
-                      "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()
-                                 if k != "workers"}}
-        (tmp / MARKER).write_text(json.dumps(provenance, indent=1) + "\n", encoding="utf-8")
+    pool = _pool(workers)
+    try:
+        with atomic_directory(out_dir) as tmp, _Progress(progress, n_total) as bar:
+            streams = _generate(config, tmp, pool, max(workers, 1) if pool is not None else 1, bar, stats)
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+    names, splits, counts = streams
     seconds = time.perf_counter() - t0
     return {
         "out_dir": str(out_dir), "version": config.version, "scenes": config.scenes, "samples": n_total,
-        "annotations": len(writer.tables["sample_annotation"]), "instances": len(writer.tables["instance"]),
+        "annotations": counts["sample_annotation"], "instances": counts["instance"],
         "images": 0 if config.tables_only else n_total * len(CAMERA_CHANNELS), "tables_only": config.tables_only,
+        "workers": workers if pool is not None else 0,
         "splits": {k: len(v) for k, v in splits.items() if k in ("train", "val")},
         "boxes_per_class": {c: stats.get(c, 0) for c in DETECTION_CLASSES},
         "seconds": round(seconds, 3), "samples_per_second": round(n_total / max(seconds, 1e-9), 2),
     }
 
 
+def _generate(config: SyntheticConfig, tmp: Path, pool, workers: int, bar, stats: Counter) -> tuple:
+    """Everything inside the temporary folder; returns (scene names, splits, table record counts)."""
+    if not config.tables_only:
+        for ch in (*CAMERA_CHANNELS, LIDAR_CHANNEL):
+            (tmp / "samples" / ch).mkdir(parents=True, exist_ok=True)
+    writer = TableWriter(config)
+    stream = TableStream(tmp / config.version)
+    names = []
+    try:
+        source = _table_scenes(config, pool) if config.tables_only else _rendered_scenes(config, tmp, pool, workers)
+        for _, chunks, globs, name, scene_stats in source:
+            stream.append(chunks)
+            writer.merge_globals(globs)
+            names.append(name)
+            stats.update(scene_stats)
+            bar.advance(config.samples_per_scene)
+    finally:
+        stream.close()
+    splits = splits_for(config, names)
+    writer.write_globals(tmp, splits)
+    provenance = {"generator": "polarbevdet make-synthetic", "format_version": FORMAT_VERSION,
+                  "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()
+                             if k != "workers"}}
+    (tmp / MARKER).write_text(json.dumps(provenance, indent=1) + "\n", encoding="utf-8")
+    (tmp / "README.md").write_text(_readme(config, names, splits, stream.counts, stats), encoding="utf-8")
+    return names, splits, stream.counts
+
+
+def regenerate_command(config: SyntheticConfig, out: str = "DIR") -> str:
+    """The `polarbev make-synthetic` command line that produces this configuration."""
+    default = SyntheticConfig()
+    flags = [("seed", "--seed"), ("scenes", "--scenes"), ("samples_per_scene", "--samples-per-scene"),
+             ("objects_per_scene", "--objects-per-scene"), ("version", "--version"),
+             ("lidar_azimuth_steps", "--lidar-azimuth-steps"), ("jpeg_quality", "--jpeg-quality")]
+    parts = ["polarbev make-synthetic", "--out", out]
+    for field, flag in flags:
+        if getattr(config, field) != getattr(default, field):
+            parts += [flag, str(getattr(config, field))]
+    if config.resolution != default.resolution:
+        parts += ["--resolution", f"{config.resolution[0]}x{config.resolution[1]}"]
+    if config.tables_only:
+        parts.append("--tables-only")
+    other = [f.name for f in fields(config) if f.name not in {x for x, _ in flags} | {
+        "resolution", "tables_only", "workers"} and getattr(config, f.name) != getattr(default, f.name)]
+    if other:  # only settable from Python
+        return f"make_synthetic(out, SyntheticConfig(...)) with {', '.join(other)} changed"
+    return " ".join(parts)
+
+
+def _readme(config: SyntheticConfig, names: list[str], splits: dict, counts: dict, stats: Counter) -> str:
+    """README of a generated dataroot (deterministic: no timings)."""
+    per_class = ", ".join(f"{c} {stats.get(c, 0)}" for c in DETECTION_CLASSES)
+    files = "no sensor files (tables only)" if config.tables_only else (
+        f"{len(names) * config.samples_per_scene * len(CAMERA_CHANNELS)} JPEG images "
+        f"({config.resolution[0]}x{config.resolution[1]}) and {len(names) * config.samples_per_scene} LIDAR_TOP sweeps")
+    return f"""# Synthetic nuScenes-format dataroot
+
+Generated by `polarbevdet` (`polarbev make-synthetic`); the official nuscenes-devkit loads it:
+`NuScenes(version="{config.version}", dataroot=<this folder>)`.
+
+- {len(names)} scenes x {config.samples_per_scene} key frames (2 Hz), {counts["sample_annotation"]} annotations of
+  {counts["instance"]} objects; {files}.
+- Annotations per detection class: {per_class}.
+- Splits (`{config.version}/splits.json`): train = {", ".join(splits["train"]) or "-"}; val =
+  {", ".join(splits["val"]) or "-"}. The same lists are also named `synth_train` / `synth_val`, which the devkit
+  treats as custom splits (it maps `train` / `val` to the official nuScenes scene lists).
+- `synthetic.json` holds the full configuration.
+
+Regenerate (byte-identical on the same software stack):
+
+    {regenerate_command(config)}
+
+## Licence
+Everything here is synthetic: the images, point clouds, poses, scenes and annotations are rendered
+procedurally from a random seed and contain no nuScenes sensor data. The camera and LiDAR calibration values
+(`calibrated_sensor`) are those of the public nuScenes rig (nuScenes, Motional; CC BY-NC-SA 4.0), used as
+facts about the sensor geometry. Scene names (`synth-NNNN`), tokens and log names are synthetic. The data are
+distributed with polarbevdet under its licence (Apache-2.0).
+"""
+
+
 class _Progress:
     """A rich progress bar with rate and ETA (or nothing)."""
 
-    def __init__(self, enabled: bool, total: int, tables_only: bool) -> None:
-        self.enabled, self.total, self.tables_only = enabled, total, tables_only
+    def __init__(self, enabled: bool, total: int) -> None:
+        self.enabled, self.total = enabled, total
         self._p = None
 
     def __enter__(self) -> "_Progress":

@@ -82,8 +82,9 @@ def face_albedo(pattern: int, a: np.ndarray, b: np.ndarray, width, height, col_a
         fa = _frac(a / p0)
         fb = _frac((b - p2) / p1)
         m = (fa > f32(0.18)) & (fa < f32(0.82)) & (fb > f32(0.3)) & (fb < f32(0.82)) & (b > p2) & (b < height - 0.6)
-        shop = (b < p2 * f32(0.8)) & (b > f32(0.3)) & (_frac(a / (2 * p0)) < f32(0.7)) & (p3 > 0.5)
-        out = _mix(m | shop, cb, ca)
+        if np.any(p3 > 0.5):  # shop windows on the ground floor
+            m |= (b < p2 * f32(0.8)) & (b > f32(0.3)) & (_frac(a / (2 * p0)) < f32(0.7)) & (p3 > 0.5)
+        out = _mix(m, cb, ca)
     elif pattern in (FRONT, REAR):  # lights near the bottom corners, a grille / plate in the middle
         band = (b >= p0) & (b < p0 + p1)
         rel = a / np.maximum(width, 1e-6)

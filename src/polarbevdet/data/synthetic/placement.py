@@ -132,7 +132,9 @@ def _construction_zone(p: _Placer, det: dict[str, int], parking: list[Band], fur
     band = parking[int(rng.integers(len(parking)))] if parking else furniture[int(rng.integers(len(furniture)))]
     n_cv = int(rng.integers(0, det["construction_vehicle"] + 1)) if parking else 0
     n_work = min(det["pedestrian"] // 4, 3) if parking else 0
-    len_a = max(8.0, 2.7 * det["barrier"], 2.5 * det["traffic_cone"]) if det["barrier"] + det["traffic_cone"] else 0.0
+    barriers = [p.size("barrier") for _ in range(det["barrier"])]
+    row = sum(b[0] for b in barriers) + 0.25 * len(barriers)  # barriers stand side by side across the lane
+    len_a = max(8.0, row + 1.0, 2.5 * det["traffic_cone"]) if det["barrier"] + det["traffic_cone"] else 0.0
     len_b = 8.0 * n_cv
     if len_a + len_b == 0:
         return
@@ -144,11 +146,12 @@ def _construction_zone(p: _Placer, det: dict[str, int], parking: list[Band], fur
     inward = -band.side  # from the outer edge towards the traffic
     start = zone_s - (len_a + len_b) / 2
     still = SpeedProfile.constant(0.0)
-    for i in range(det["barrier"]):
-        wlh = p.size("barrier")
+    s_next = start + 0.5
+    for wlh in barriers:
         t = outer + inward * (wlh[1] / 2 + 0.1)
-        p.add("barrier", wlh, LaneMotion(start + 1.4 + i * 2.7, t, still, 1.0, np.pi / 2 + rng.normal(0, 0.04)),
+        p.add("barrier", wlh, LaneMotion(s_next + wlh[0] / 2, t, still, 1.0, np.pi / 2 + rng.normal(0, 0.03)),
               "static")
+        s_next += wlh[0] + 0.25
     n_cones = det["traffic_cone"]
     for i in range(n_cones):
         s = start + 0.5 + (i + 0.5) * (len_a - 1.0) / n_cones
@@ -237,7 +240,8 @@ def place_actors(world: SceneWorld, n: int, rng: np.random.Generator, *, ego_lan
     groups: list[list[tuple]] = [[] for _ in sub_lanes]
     for _ in range(det["pedestrian"]):
         kind = str(rng.choice(["pedestrian", "child", "police_officer"], p=[0.86, 0.1, 0.04]))
-        groups[int(rng.integers(len(sub_lanes)))].append((kind, p.size(kind), False, None))
+        j = int(rng.integers(len(sub_lanes)))
+        groups[j].append((kind, p.size(kind, max_w=sub_lanes[j][0].width - 0.05), False, None))
     for (sub, prof), group in zip(sub_lanes, groups):
         p.platoon(sub, prof, group, (0.8, 6.0) if prof.is_static else (1.5, 12.0), "walker")
 

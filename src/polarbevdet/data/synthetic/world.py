@@ -267,7 +267,7 @@ def _buildings(rng: np.random.Generator, road: Road, info: dict, s_lo: float, s_
                          float(rng.random() < 0.5))
                 out.append(static_box((float(x), float(y), height / 2), (width, depth, height), float(psi),
                                       np.clip(col, 0, 1), refl=0.3, pattern=WINDOWS, col_b=glass, prm=pitch,
-                                      noise=0.025, faces={4: (SOLID, col * 0.6, None, None)}))
+                                      noise=0.0, faces={4: (SOLID, col * 0.6, None, None)}))
             s += width + (rng.uniform(0.0, 12.0) if rng.random() < 0.6 else 0.3)
     return out
 

@@ -61,6 +61,16 @@ class TableWriter:
         key = "|".join([str(self.config.seed), kind, *map(str, ids)])
         return hashlib.md5(key.encode()).hexdigest()
 
+    def tokens(self, kind: str, prefix: tuple, suffixes: list) -> list[str]:
+        """`token(kind, *prefix, suffix)` for many suffixes (faster)."""
+        base = hashlib.md5("|".join([str(self.config.seed), kind, *map(str, prefix), ""]).encode())
+        out = []
+        for suf in suffixes:
+            h = base.copy()
+            h.update(str(suf).encode())
+            out.append(h.hexdigest())
+        return out
+
     # -- per scene -----------------------------------------------------------------------------------
     def _log(self, world: SceneWorld) -> str:
         if world.log_index not in self._logs:
@@ -96,7 +106,7 @@ class TableWriter:
                   description: str) -> None:
         log_token = self._log(world)
         scene_token = self.token("scene", world.index)
-        sample_tokens = [self.token("sample", world.index, k) for k in range(len(timings))]
+        sample_tokens = self.tokens("sample", (world.index,), list(range(len(timings))))
         width, height = self.config.resolution
         for k, (tok, tim) in enumerate(zip(sample_tokens, timings)):
             self.tables["sample"].append({
@@ -104,7 +114,7 @@ class TableWriter:
                 "next": sample_tokens[k + 1] if k + 1 < len(timings) else "", "scene_token": scene_token})
         for channel in SENSOR_CHANNELS:
             calib = self._calibrated(world, channel)
-            sd_tokens = [self.token("sample_data", world.index, k, channel) for k in range(len(timings))]
+            sd_tokens = self.tokens("sample_data", (world.index,), [f"{k}|{channel}" for k in range(len(timings))])
             stamps = [tim.lidar_us if channel == LIDAR_CHANNEL else tim.camera_us[channel] for tim in timings]
             x, y, yaw, pitch, roll = world.ego_pose(np.array([scene_time(world, ts) for ts in stamps]))
             quats = ego_quaternion(yaw, pitch, roll).tolist()
@@ -128,16 +138,20 @@ class TableWriter:
     def _annotations(self, world: SceneWorld, sample_tokens: list[str], frames: list[FrameAnnotations]) -> None:
         chains: dict[int, list[int]] = {}  # actor -> positions of its records, in time order
         records: list[Record] = []
+        inst: dict[int, str] = {}
         att = self.attribute_token
         for k, fa in enumerate(frames):
             sample_token = sample_tokens[k]
-            for actor, tr, size, rot, attr, nl, nr, vis in zip(
-                    fa.actor.tolist(), fa.translation.tolist(), fa.size_wlh.tolist(), fa.rotation.tolist(),
+            actors = fa.actor.tolist()
+            ann_tokens = self.tokens("sample_annotation", (world.index, k), actors)
+            for actor, tok, tr, size, rot, attr, nl, nr, vis in zip(
+                    actors, ann_tokens, fa.translation.tolist(), fa.size_wlh.tolist(), fa.rotation.tolist(),
                     fa.attribute, fa.num_lidar_pts.tolist(), fa.num_radar_pts.tolist(), fa.visibility):
                 chains.setdefault(actor, []).append(len(records))
+                if actor not in inst:
+                    inst[actor] = self.token("instance", world.index, actor)
                 records.append({
-                    "token": self.token("sample_annotation", world.index, k, actor), "sample_token": sample_token,
-                    "instance_token": self.token("instance", world.index, actor), "visibility_token": vis,
+                    "token": tok, "sample_token": sample_token, "instance_token": inst[actor], "visibility_token": vis,
                     "attribute_tokens": [att[attr]] if attr else [], "translation": tr, "size": size,
                     "rotation": rot, "prev": "", "next": "", "num_lidar_pts": nl, "num_radar_pts": nr})
         for actor in sorted(chains):
@@ -148,33 +162,88 @@ class TableWriter:
                 if i + 1 < len(pos):
                     records[p]["next"] = records[pos[i + 1]]["token"]
             self.tables["instance"].append({
-                "token": self.token("instance", world.index, actor),
+                "token": inst[actor],
                 "category_token": self.category_token[world.actors[actor].category], "nbr_annotations": len(pos),
                 "first_annotation_token": records[pos[0]]["token"], "last_annotation_token": records[pos[-1]]["token"]})
         self.tables["sample_annotation"].extend(records)
 
     # -- output --------------------------------------------------------------------------------------
-    def write(self, root: Path, splits: dict[str, list[str]]) -> None:
+    def take_scene_chunks(self) -> tuple[dict[str, str], dict[str, list[Record]]]:
+        """Encode and clear the per-scene tables; also return the global records made so far (log, map,
+        calibrated_sensor) so that another writer can merge them."""
+        chunks = {name: encode_records(self.tables[name]) for name in SCENE_TABLES}
+        for name in SCENE_TABLES:
+            self.tables[name] = []
+        return chunks, {name: self.tables[name] for name in ("log", "map", "calibrated_sensor")}
+
+    def merge_globals(self, other: dict[str, list[Record]]) -> None:
+        """Add log / map / calibrated_sensor records of another writer (same config) not yet present."""
+        for name in ("log", "calibrated_sensor"):
+            have = {r["token"] for r in self.tables[name]}
+            self.tables[name].extend(r for r in other[name] if r["token"] not in have)
+        maps = {m["token"]: m for m in self.tables["map"]}
+        for m in other["map"]:
+            if m["token"] not in maps:
+                maps[m["token"]] = {**m, "log_tokens": list(m["log_tokens"])}
+                self.tables["map"].append(maps[m["token"]])
+            else:
+                maps[m["token"]]["log_tokens"].extend(t for t in m["log_tokens"]
+                                                      if t not in maps[m["token"]]["log_tokens"])
+
+    def write_globals(self, root: Path, splits: dict[str, list[str]]) -> None:
         version_dir = root / self.config.version
         version_dir.mkdir(parents=True, exist_ok=True)
         for name in TABLE_NAMES:
-            write_records(version_dir / f"{name}.json", self.tables[name])
+            if name not in SCENE_TABLES:
+                with open(version_dir / f"{name}.json", "w", encoding="utf-8") as fh:
+                    fh.write(wrap_chunks([encode_records(self.tables[name])]))
         (version_dir / "splits.json").write_text(json.dumps(splits, indent=1) + "\n", encoding="utf-8")
         (root / "maps").mkdir(exist_ok=True)
         for m in self.tables["map"]:
             (root / m["filename"]).write_bytes(MAP_PLACEHOLDER_PNG)
 
 
-def write_records(path: Path, records: list[Record]) -> None:
-    """A JSON list with one record per line."""
-    with open(path, "w", encoding="utf-8") as fh:
-        if not records:
-            fh.write("[]\n")
-            return
-        fh.write("[\n")
-        dumps = json.JSONEncoder(ensure_ascii=True, allow_nan=False).encode
-        fh.write(",\n".join(dumps(r) for r in records))
-        fh.write("\n]\n")
+SCENE_TABLES = ("scene", "sample", "sample_data", "ego_pose", "sample_annotation", "instance")
+def encode_records(records: list[Record]) -> str:
+    """Records as JSON objects, one per line, joined by ',\n' (no brackets).
+
+    One C-accelerated `json.dumps` of the whole list, then a line break between records: records are flat
+    (no nested objects) and their strings never contain '}, {', so the split is exact.
+    """
+    if not records:
+        return ""
+    text = json.dumps(records, ensure_ascii=True, allow_nan=False)
+    return text[1:-1].replace("}, {", "},\n{")
+
+
+def wrap_chunks(chunks: list[str]) -> str:
+    body = ",\n".join(c for c in chunks if c)
+    return "[\n" + body + "\n]\n" if body else "[]\n"
+
+
+class TableStream:
+    """The per-scene tables written chunk by chunk (scene order), so memory stays flat for any size."""
+
+    def __init__(self, version_dir: Path) -> None:
+        version_dir.mkdir(parents=True, exist_ok=True)
+        self._files = {name: open(version_dir / f"{name}.json", "w", encoding="utf-8") for name in SCENE_TABLES}
+        self._empty = {name: True for name in SCENE_TABLES}
+        self.counts = {name: 0 for name in SCENE_TABLES}
+
+    def append(self, chunks: dict[str, str]) -> None:
+        for name, text in chunks.items():
+            if not text:
+                continue
+            fh = self._files[name]
+            fh.write("[\n" if self._empty[name] else ",\n")
+            fh.write(text)
+            self._empty[name] = False
+            self.counts[name] += text.count("\n") + 1
+
+    def close(self) -> None:
+        for name, fh in self._files.items():
+            fh.write("[]\n" if self._empty[name] else "\n]\n")
+            fh.close()
 
 
 def _placeholder_png() -> bytes:
