@@ -39,7 +39,8 @@ def register(app: typer.Typer) -> None:
         """Evaluate detections on a nuScenes split: NDS, mAP, mATE/mASE/mAOE/mAVE/mAAE, per-class AP."""
         from polarbevdet.errors import UserError
         from polarbevdet.eval.config import DetectionConfig
-        from polarbevdet.eval.evaluate import evaluate_results, parse_distance_bins
+        from polarbevdet.eval.distance import parse_distance_bins
+        from polarbevdet.eval.evaluate import evaluate_results
         from polarbevdet.eval.report import print_report, write_report
         from polarbevdet.eval.results import ResultsValidationError
         from polarbevdet.eval.split import default_dataroot, default_version

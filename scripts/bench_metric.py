@@ -237,30 +237,31 @@ def run_pair(label: str, dataroot: Path, version: str, split: str, results: Path
     env = dict(os.environ, POLARBEV_PROGRESS="0")
     ours_cmd = [str(Path(sys.executable).parent / "polarbev"), "eval", "--results", str(results), "--dataroot",
                 str(dataroot), "--version", version, "--split", split, "--out", str(ours_out)]
-    t_ours, m_ours, _ = timed_child(ours_cmd, env)
-    print(f"[{label}] ours   (polarbev eval):      {t_ours:8.2f} s   peak {m_ours:8.0f} MiB", flush=True)
+    t_ours, c_ours, m_ours, _ = timed_child(ours_cmd, env)
+    print(f"[{label}] ours   (polarbev eval):      {t_ours:8.2f} s wall  {c_ours:8.2f} s cpu   peak {m_ours:8.0f} MiB",
+          flush=True)
     if skip_devkit:
         return math.nan, math.nan
     dk_cmd = [devkit_python, str(DEVKIT_SCRIPT), "--dataroot", str(dataroot), "--version", version,
               "--results", str(results), "--eval-set", split, "--out", str(dk_out)]
-    t_dk, m_dk, out = timed_child(dk_cmd, env)
+    t_dk, c_dk, m_dk, out = timed_child(dk_cmd, env)
     status = json.loads([ln for ln in out.splitlines() if ln.startswith("{")][-1])
     if not status["ok"]:
         raise SystemExit(f"devkit refused the case: {status['error']}")
-    print(f"[{label}] devkit (DetectionEval):      {t_dk:8.2f} s   peak {m_dk:8.0f} MiB   "
+    print(f"[{label}] devkit (DetectionEval):      {t_dk:8.2f} s wall  {c_dk:8.2f} s cpu   peak {m_dk:8.0f} MiB   "
           f"(of which NuScenes() {status['load_seconds']:.1f} s)", flush=True)
     ours = json.loads((ours_out / "metrics_summary.json").read_text())
     theirs = json.loads((dk_out / "metrics_summary.json").read_text())
     diff = max_abs_diff(ours, theirs)
     ratio = t_dk / t_ours
-    print(f"[{label}] speedup {ratio:.1f}x   max |diff| of metrics_summary.json numbers: {diff:.3g}   "
+    print(f"[{label}] speedup {ratio:.1f}x wall, {c_dk / c_ours:.1f}x cpu   max |diff| of metrics_summary.json numbers: {diff:.3g}   "
           f"NDS {ours['nd_score']:.4f} / {theirs['nd_score']:.4f}   mAP {ours['mean_ap']:.4f} / {theirs['mean_ap']:.4f}",
           flush=True)
     return ratio, diff
 
 
-def timed_child(cmd: list[str], env: dict) -> tuple[float, float, str]:
-    """Wall time and the peak RSS of exactly this child (os.wait4), plus its stdout."""
+def timed_child(cmd: list[str], env: dict) -> tuple[float, float, float, str]:
+    """Wall time, CPU time (user + sys) and peak RSS (MiB) of exactly this child (os.wait4), and its stdout."""
     t0 = time.perf_counter()
     with tempfile.TemporaryFile() as so, tempfile.TemporaryFile() as se:
         p = subprocess.Popen(cmd, stdout=so, stderr=se, env=env, cwd=REPO)
@@ -272,7 +273,7 @@ def timed_child(cmd: list[str], env: dict) -> tuple[float, float, str]:
         out, err = so.read().decode(), se.read().decode()
     if p.returncode != 0:
         raise SystemExit(f"command failed ({p.returncode}): {' '.join(cmd)}\n{err[-3000:]}")
-    return wall, ru.ru_maxrss / 1024, out
+    return wall, ru.ru_utime + ru.ru_stime, ru.ru_maxrss / 1024, out
 
 
 def max_abs_diff(ours: dict, theirs: dict) -> float:

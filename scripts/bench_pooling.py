@@ -44,7 +44,7 @@ from polarbevdet.model.frustum import DepthBins, frustum_to_bev, make_frustum, r
 
 IMAGE, FEAT, CHANNELS = (256, 704), (16, 44), 80
 METHODS = ("ours", "naive", "cumsum")
-LABELS = {"ours": "ours (sparse CSR product)", "naive": "naive materialise + index_add_", "cumsum": "LSS cumsum trick"}
+LABELS = {"ours": "ours (sparse CSR product)", "naive": "naive (materialise, index_add_)", "cumsum": "LSS cumsum trick"}
 
 
 def setup(batch: int, device: torch.device, seed: int = 0):
@@ -89,12 +89,13 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def timed(fn, device) -> float:
+def timed(fn, device) -> tuple[float, float]:
+    """(wall seconds, process CPU seconds summed over threads) of fn()."""
     sync(device)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     fn()
     sync(device)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def time_methods(batch: int, device: torch.device, repeats: int) -> dict:
@@ -113,10 +114,12 @@ def time_methods(batch: int, device: torch.device, repeats: int) -> dict:
             cached[m].append(timed(lambda: run(m, depth, context, cells, grid, structs[m], grad), device))
             build[m].append(timed(lambda: structure(m, cells, grid), device))
             uncached[m].append(timed(lambda: uncached_step(m, frustum, geom, depth, context, grid, grad), device))
-    med = lambda xs: 1000 * statistics.median(xs)  # noqa: E731
+    med = lambda xs: 1000 * statistics.median(x[0] for x in xs)  # noqa: E731  wall clock
     plan = structs["ours"]
     return {
         "cached_ms": {m: med(v) for m, v in cached.items()},
+        "cached_min_ms": {m: 1000 * min(x[0] for x in v) for m, v in cached.items()},
+        "cached_cpu_ms": {m: 1000 * statistics.median(x[1] for x in v) for m, v in cached.items()},
         "uncached_ms": {m: med(v) for m, v in uncached.items()},
         "build_ms": {m: med(v) for m, v in build.items()},
         "geometry_ms": med(geometry),
@@ -191,14 +194,16 @@ def main() -> None:
         frustum_mib = b * 6 * 102 * 16 * 44 * CHANNELS * 4 / 2**20
         print(f"\nbatch {b}: {t['points']:,} frustum points in the grid, {t['pairs']:,} (cell, pixel) pairs; "
               f"B·N·D·H·W·C float32 = {frustum_mib:.0f} MiB; peak memory by {mem['ours']['how']}")
-        print(f"{'method':34s} {'fwd+bwd ms':>11s} {'x ours':>7s} {'peak MiB':>9s} {'x ours':>7s} "
-              f"{'struct ms':>10s} {'uncached step ms':>17s} {'x ours':>7s}")
+        print(f"{'method':31s} {'fwd+bwd ms':>10s} {'x ours':>7s} {'min ms':>7s} {'cpu ms':>7s} {'peak MiB':>9s} "
+              f"{'x ours':>7s} {'struct ms':>9s} {'uncached ms':>11s} {'x ours':>7s}")
         for m in METHODS:
             c, pk, u = t["cached_ms"][m], mem[m]["peak_mib"], t["uncached_ms"][m]
-            print(f"{LABELS[m]:34s} {c:11.1f} {c / t['cached_ms']['ours']:7.2f} {pk:9.1f} {pk / mem['ours']['peak_mib']:7.2f} "
-                  f"{t['build_ms'][m]:10.1f} {u:17.1f} {u / t['uncached_ms']['ours']:7.2f}")
-        print(f"(shared geometry: frustum -> BEV -> cells {t['geometry_ms']:.1f} ms; 'struct' = plan / sort built once "
-              f"per geometry; 'uncached step' = geometry + struct + fwd + bwd)")
+            print(f"{LABELS[m]:31s} {c:10.1f} {c / t['cached_ms']['ours']:7.2f} {t['cached_min_ms'][m]:7.1f} "
+                  f"{t['cached_cpu_ms'][m]:7.1f} {pk:9.1f} {pk / mem['ours']['peak_mib']:7.2f} {t['build_ms'][m]:9.1f} "
+                  f"{u:11.1f} {u / t['uncached_ms']['ours']:7.2f}")
+        print(f"(fwd+bwd: median wall clock with cached structures; min: fastest repeat; cpu: median process CPU time, "
+              f"all threads; struct: plan / sort built once per geometry; uncached: geometry {t['geometry_ms']:.1f} ms "
+              f"+ struct + fwd + bwd, i.e. a training step with augmentation)")
         summary[b] = (t, mem)
     t, mem = summary[min(summary)]
     print(f"\nspeedup_vs_cumsum={t['cached_ms']['cumsum'] / t['cached_ms']['ours']:.2f} "

@@ -62,7 +62,7 @@ def _split_file(work: Path, name: str, scenes: list[str]) -> Path:
 
 # -- real mini_val GT ---------------------------------------------------------------------------------------
 REALGT_CASES = ["mini_val-copied", "mini_val-noisy", "mini_val-tied", "mini_val-tied_reordered",
-                "real_minival-tied_reordered", "scene0916-sparse"]
+                "real_minival-tied_reordered"]
 
 
 @pytest.fixture(scope="module")
@@ -75,22 +75,14 @@ def realgt_runs(realgt_minival, devkit_python, tmp_path_factory):
     tables = NuScenesTables(realgt_minival, version)
     mv = list(select_split(tables, "mini_val").sample_tokens)
     gt, ego = gt_boxes(realgt_minival, version, mv)
-    half = _split_file(work, "half", ["scene-0916"])
-    half_tokens = list(select_split(tables, "half", half).sample_tokens)
-    all_tokens = split_samples(realgt_minival, version)
-    gt_all, ego_all = gt_boxes(realgt_minival, version, all_tokens)
-    noisy = make_results("noisy", gt, ego, seed=1, fp_per_sample=12)
-    tied = make_results("tied", gt, ego, seed=2, fp_per_sample=12)
-    # sparse: the samples of scene-0916 plus others outside the split (ignored by the custom path)
-    sparse = make_results("sparse", gt_all, ego_all, seed=3, fp_per_sample=12)
-    assert set(half_tokens) < set(sparse["results"])
+    noisy = make_results("noisy", gt, ego, seed=1, fp_per_sample=10)
+    tied = make_results("tied", gt, ego, seed=2, fp_per_sample=5)
     specs = [
         ("mini_val-copied", "mini_val", None, make_results("copied", gt, ego, seed=0)),
         ("mini_val-noisy", "mini_val", None, noisy),
         ("mini_val-tied", "mini_val", None, tied),
         ("mini_val-tied_reordered", "mini_val", None, reorder(tied)),
         ("real_minival-tied_reordered", "real_minival", None, reorder(tied)),
-        ("scene0916-sparse", "half", half, sparse),
     ]
     return build_runs(devkit_python, realgt_minival, version, specs, work)
 
@@ -151,7 +143,7 @@ def test_real_a_matches_devkit(real_a, devkit_python, tmp_path):
     assert abs(runs["copied"][0]["mean_ap"] - 0.4943) < 1e-4
 
 
-def test_real_b_matches_devkit(real_b, devkit_python, tmp_path):
+def test_real_b_matches_devkit_and_cli_writes_the_devkit_file(real_b, devkit_python, tmp_path):
     version = "v1.0-trainval"
     tokens = split_samples(real_b, version)
     gt, ego = gt_boxes(real_b, version, tokens)
@@ -160,28 +152,19 @@ def test_real_b_matches_devkit(real_b, devkit_python, tmp_path):
     for case_id, (ours, theirs) in build_runs(devkit_python, real_b, version, specs, tmp_path).items():
         assert compare_summaries(ours, theirs) == [], case_id
         assert theirs["mean_ap"] > 0.05
-
-
-# -- the CLI end to end ---------------------------------------------------------------------------------------
-def test_cli_writes_the_devkit_file(real_b, devkit_python, tmp_path):
-    version = "v1.0-trainval"
-    tokens = split_samples(real_b, version)
-    gt, ego = gt_boxes(real_b, version, tokens)
-    res = write_results(tmp_path / "r.json", make_results("noisy", gt, ego, seed=8))
-    out = tmp_path / "ours"
+    # the CLI end to end: the file it writes is the devkit's file
+    out = tmp_path / "cli"
     env = dict(os.environ, POLARBEV_PROGRESS="0")
-    proc = subprocess.run([sys.executable, "-m", "polarbevdet_cli.main", "eval", "--results", str(res),
+    proc = subprocess.run([sys.executable, "-m", "polarbevdet_cli.main", "eval", "--results", str(tmp_path / "noisy.json"),
                            "--dataroot", str(real_b), "--version", version, "--split", "val", "--out", str(out)],
                           capture_output=True, text=True, env=env, cwd=REPO)
     assert proc.returncode == 0, proc.stderr
-    job = [{"results": str(res), "eval_set": "val", "out": str(tmp_path / "dk"), "split_file": None, "config": None}]
-    theirs = run_devkit(devkit_python, real_b, version, job, tmp_path)[0]
     text = (out / "metrics_summary.json").read_text()
-    assert compare_summaries(json.loads(text), theirs) == []
-    dk_text = (tmp_path / "dk" / "metrics_summary.json").read_text()
+    dk_text = (tmp_path / "dk_noisy" / "metrics_summary.json").read_text()
+    assert compare_summaries(json.loads(text), json.loads(dk_text)) == []
     strip = lambda t: [ln for ln in t.splitlines() if '"eval_time"' not in ln]  # noqa: E731
     assert len(strip(text)) == len(strip(dk_text))  # same layout: json.dump(indent=2), NaN literals
-    assert "NaN" in text
+    assert "NaN" in text and "NaN" in dk_text
 
 
 # -- hand-made edge cases (tests/metric_tables.py dataroot) -----------------------------------------------------
@@ -242,3 +225,56 @@ def test_micro_edge_cases_match_devkit(devkit_python, tmp_path):
     for case_id, (ours, theirs) in build_runs(devkit_python, tmp_path / "root", V, specs, tmp_path).items():
         assert compare_summaries(ours, theirs) == [], case_id
         assert theirs["mean_ap"] > 0.05
+
+
+# -- synthetic dataroots (polarbevdet.data.synthetic, tables only) -----------------------------------------------
+SYNTH_CASES = ["synth_val-noisy", "synth_val-tied", "synth_val-tied_reordered", "synth_val-sparse", "all-copied",
+               "all-dense"]
+
+
+@pytest.fixture(scope="module")
+def synth_runs(devkit_python, tmp_path_factory):
+    from polarbevdet.data.synthetic import SyntheticConfig, make_synthetic
+
+    work = tmp_path_factory.mktemp("synth")
+    root = work / "root"
+    version = "v1.0-synth"
+    make_synthetic(root, SyntheticConfig(seed=3, scenes=4, samples_per_scene=8, objects_per_scene=50,
+                                         tables_only=True, version=version))
+    from polarbevdet.data.tables import NuScenesTables
+    from polarbevdet.eval.split import select_split
+
+    tables = NuScenesTables(root, version)
+    scenes = [s["name"] for s in tables.table("scene")]
+    sf = _split_file(work, "all", scenes)
+    val_tokens = list(select_split(tables, "synth_val").sample_tokens)
+    all_tokens = list(select_split(tables, "all", sf).sample_tokens)
+    gv, ev = gt_boxes(root, version, val_tokens)
+    ga, ea = gt_boxes(root, version, all_tokens)
+    tied = make_results("tied", gv, ev, seed=32, fp_per_sample=20)
+    specs = [
+        ("synth_val-noisy", "synth_val", None, make_results("noisy", gv, ev, seed=31, fp_per_sample=20)),
+        ("synth_val-tied", "synth_val", None, tied),
+        ("synth_val-tied_reordered", "synth_val", None, reorder(tied)),
+        # results for every sample, evaluated on synth_val: the custom path ignores the others
+        ("synth_val-sparse", "synth_val", None, make_results("sparse", ga, ea, seed=33, fp_per_sample=20)),
+        ("all-copied", "all", sf, make_results("copied", ga, ea, seed=34)),
+        ("all-dense", "all", sf, make_results("dense", ga, ea, seed=35)),
+    ]
+    runs = build_runs(devkit_python, root, version, specs, work)
+    runs["_n"] = (len(val_tokens), len(all_tokens), sum(len(v) for v in ga.values()))
+    return runs
+
+
+@pytest.mark.parametrize("case_id", SYNTH_CASES)
+def test_synthetic_matches_devkit(synth_runs, case_id):
+    ours, theirs = synth_runs[case_id]
+    assert compare_summaries(ours, theirs) == []
+    assert theirs["mean_ap"] > 0.01  # the case scores something (sparse: few classes and samples left)
+
+
+def test_synthetic_cases_are_meaningful(synth_runs):
+    n_val, n_all, n_gt = synth_runs["_n"]
+    assert 0 < n_val < n_all and n_gt > 10 * n_all  # several classes and boxes per sample
+    assert compare_summaries(synth_runs["synth_val-tied"][1], synth_runs["synth_val-tied_reordered"][1])
+    assert synth_runs["all-copied"][1]["mean_ap"] > synth_runs["synth_val-sparse"][1]["mean_ap"]

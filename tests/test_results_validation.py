@@ -207,9 +207,8 @@ def test_null_string_bool_in_velocity(root, tmp_path, velocity):
     assert f"sample {tok} box 0: field 'velocity'" in line
 
 
-def test_byte_count_shortcut_cannot_be_fooled(root, tmp_path):
-    """The fast path skips per-number type checks only when byte counts prove there are no strays; escapes
-    in meta that could offset a stray boolean or string must not let one through."""
+def test_strays_with_escapes_in_meta(root, tmp_path):
+    """A boolean or a string among the numbers is found whatever else the file holds (escapes in meta)."""
     t0, t1 = root[1][0], root[1][1]
     box = json.dumps(good_box(t0, translation=[10.0, True, 1.0]))
     raw = '{"meta": {"note": "tr\\u0075e \\u0022"}, "results": {"%s": [%s], "%s": []}}' % (t0, box, t1)
@@ -227,18 +226,57 @@ def test_extra_string_fields_are_accepted(root, tmp_path):
     assert r.n_pred["car"] == 1
 
 
-def test_no_strays_byte_count():
-    t = "a" * 32
-    doc = {"meta": {"use_camera": True, "x": "say \"hi\""}, "results": {t: [good_box(t)], "b" * 32: []}}
-    flat = doc["results"][t]
+@pytest.mark.parametrize("field,value", [("translation", [10 ** 400, 0, 0]), ("velocity", [10 ** 400, 0]),
+                                         ("detection_score", 10 ** 400), ("num_pts", 10 ** 400)])
+def test_integers_beyond_float_range(root, tmp_path, field, value):
+    tok = root[1][0]
+    (line,) = violations(root, tmp_path, split_a(root, [good_box(tok, **{field: value})]))
+    assert f"box 0: field '{field}'" in line
 
-    def check(d, ignored=()):
-        raw = json.dumps(d).encode()
-        return results_mod._no_strays(raw, d, list(ignored), flat, sum(map(len, flat)))
 
-    assert check(doc)
-    assert check(doc, ignored=["b" * 32])
-    doc["results"][t] = flat = [good_box(t, translation=[1.0, True, 2.0])]
-    assert not check(doc)
-    doc["results"][t] = flat = [good_box(t, translation=[1.0, "2", 2.0])]
-    assert not check(doc)
+# -- the background loader (results parsed in a forked child) ---------------------------------------------------
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs os.fork")
+def test_child_loader_equals_in_process(root, tmp_path):
+    import numpy as np
+
+    tok = root[1][0]
+    boxes = [good_box(tok, detection_score=0.7, velocity=[math.nan, 1.0]),
+             good_box(tok, translation=[10.4, 0.0, 1.0], detection_score=0.6, num_pts=3)]
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps({"meta": {"use_camera": True, "x": [1, None]}, "results": split_a(root, boxes)}))
+    a = evaluate_results(path, root[0], V, "a", fork=True)
+    b = evaluate_results(path, root[0], V, "a", fork=False)
+    assert compare_summaries(a.summary, b.summary, tol=0.0) == [] and a.summary["meta"] == b.summary["meta"]
+    from polarbevdet.eval.background import ResultsLoader
+
+    pa = ResultsLoader(path, root[1][:2], set(root[1]), False, 500, "a", fork=True).result()
+    pb = ResultsLoader(path, root[1][:2], set(root[1]), False, 500, "a", fork=False).result()
+    for f in ("sample", "label", "translation", "size", "rotation", "velocity", "attribute", "score", "num_pts"):
+        x, y = getattr(pa.boxes, f), getattr(pb.boxes, f)
+        assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=True), f
+    assert pa.sample_tokens == pb.sample_tokens
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs os.fork")
+def test_child_loader_errors_propagate(root, tmp_path, monkeypatch):
+    from polarbevdet.eval import background
+
+    tok = root[1][0]
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps({"meta": {}, "results": split_a(root, [good_box(tok, size=[0, 1, 1])] * 2)}))
+    with pytest.raises(ResultsValidationError) as info:
+        background.ResultsLoader(path, root[1][:2], set(root[1]), False, 500, "a", fork=True).result()
+    lines = info.value.lines()
+    assert len(lines) == 2 and "box 1: field 'size'" in lines[1]
+    path.write_text("{")
+    with pytest.raises(UserError, match="not valid JSON"):
+        background.ResultsLoader(path, root[1][:2], set(root[1]), False, 500, "a", fork=True).result()
+
+    def broken(*a, **k):
+        raise ZeroDivisionError("boom")
+
+    monkeypatch.setattr(background, "load_results", broken)
+    with pytest.raises(RuntimeError, match="ZeroDivisionError: boom"):
+        background.ResultsLoader(path, root[1][:2], set(root[1]), False, 500, "a", fork=True).result()
+    loader = background.ResultsLoader(path, root[1][:2], set(root[1]), False, 500, "a", fork=True)
+    loader.cancel()  # a failure in the parent: the child is stopped and reaped

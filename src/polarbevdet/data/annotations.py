@@ -19,6 +19,7 @@ Imports numpy only (no torch): the metric must start fast.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from operator import itemgetter
 from typing import Any, Sequence
 
 import numpy as np
@@ -31,6 +32,7 @@ from polarbevdet.errors import UserError
 VELOCITY_MAX_TIME_DIFF = 1.5
 
 _RACK = "__rack__"
+_SAMPLE_TOKEN = itemgetter("sample_token")
 _ATTRIBUTE_SET = frozenset(ATTRIBUTES)
 
 
@@ -60,6 +62,29 @@ class SampleAnnotations:
     def num_pts(self) -> np.ndarray:
         """lidar + radar points (the devkit's `num_pts`, used by the point filter)."""
         return self.num_lidar_pts + self.num_radar_pts
+
+
+@dataclass
+class FlatAnnotations:
+    """`SampleAnnotations` of many samples concatenated, sample-major (table order within a sample)."""
+
+    sample_tokens: list[str]  # S  the requested samples (duplicates removed)
+    sample: np.ndarray  # N int64  index into sample_tokens (non-decreasing)
+    tokens: list[str]
+    instance_tokens: list[str]
+    detection_names: list[str]
+    translation: np.ndarray  # N, 3
+    size_wlh: np.ndarray  # N, 3
+    rotation: np.ndarray  # N, 4
+    velocity: np.ndarray  # N, 2
+    attribute_names: list[str]
+    num_lidar_pts: np.ndarray  # N int64
+    num_radar_pts: np.ndarray  # N int64
+    visibility_tokens: list[str]
+    rack_sample: np.ndarray  # R int64 (non-decreasing)
+    rack_translation: np.ndarray  # R, 3
+    rack_size_wlh: np.ndarray  # R, 3
+    rack_rotation: np.ndarray  # R, 4
 
 
 def _missing_field(table: str, rec: Any, field: str) -> UserError:
@@ -238,12 +263,8 @@ def _velocities(tables: NuScenesTables, recs: list[dict], trans: np.ndarray) -> 
     return vel
 
 
-def load_annotations(tables: NuScenesTables, sample_tokens: Sequence[str]) -> dict[str, SampleAnnotations]:
-    """GT annotations (10 detection classes) and bicycle racks of each requested sample.
-
-    Returns a dict keyed by sample token in the order of `sample_tokens`. Dangling references and
-    malformed fields raise a one-line `UserError` naming the table, token and field.
-    """
+def load_annotations_flat(tables: NuScenesTables, sample_tokens: Sequence[str]) -> FlatAnnotations:
+    """The annotations of all requested samples as flat arrays, sample-major (see `load_annotations`)."""
     want: dict[str, int] = {}
     for tok in sample_tokens:
         tables.get("sample", tok)  # unknown sample -> one-line error
@@ -257,14 +278,16 @@ def load_annotations(tables: NuScenesTables, sample_tokens: Sequence[str]) -> di
     det_names: list[str] = []
     rack_recs: list[dict] = []
     rack_sidx: list[int] = []
+    sa = tables.table("sample_annotation")
+    try:  # C-level passes: sample of every record, then the class of the selected ones
+        sidx = list(map(want.get, map(_SAMPLE_TOKEN, sa)))
+    except (KeyError, TypeError):
+        bad = next(r for r in sa if not isinstance(r, dict) or not isinstance(r.get("sample_token"), str))
+        raise _missing_field("sample_annotation", bad, "sample_token") from None
+    picked = [i for i, s in enumerate(sidx) if s is not None]
     unknown = object()
-    for rec in tables.table("sample_annotation"):
-        try:
-            s = want.get(rec["sample_token"])
-        except (KeyError, TypeError):
-            raise _missing_field("sample_annotation", rec, "sample_token") from None
-        if s is None:
-            continue
+    for i in picked:
+        rec = sa[i]
         itok = rec.get("instance_token")
         cls = inst_class.get(itok, unknown) if isinstance(itok, str) else unknown
         if cls is unknown:
@@ -275,10 +298,10 @@ def load_annotations(tables: NuScenesTables, sample_tokens: Sequence[str]) -> di
             continue
         if cls == _RACK:
             rack_recs.append(rec)
-            rack_sidx.append(s)
+            rack_sidx.append(sidx[i])
         else:
             det_recs.append(rec)
-            det_sidx.append(s)
+            det_sidx.append(sidx[i])
             det_names.append(cls)
 
     trans = _float_array(det_recs, "translation", 3)
@@ -296,33 +319,50 @@ def load_annotations(tables: NuScenesTables, sample_tokens: Sequence[str]) -> di
     r_rot = _float_array(rack_recs, "rotation", 4)
 
     # Group by sample, keeping table order within a sample (stable sort).
-    n_samples = len(order_tokens)
     d_sidx = np.asarray(det_sidx, dtype=np.int64)
-    d_order = np.argsort(d_sidx, kind="stable")
-    d_bounds = np.searchsorted(d_sidx[d_order], np.arange(n_samples + 1))
+    d = np.argsort(d_sidx, kind="stable")
     k_sidx = np.asarray(rack_sidx, dtype=np.int64)
-    k_order = np.argsort(k_sidx, kind="stable")
-    k_bounds = np.searchsorted(k_sidx[k_order], np.arange(n_samples + 1))
+    k = np.argsort(k_sidx, kind="stable")
+    dl = d.tolist()
+    return FlatAnnotations(
+        sample_tokens=order_tokens, sample=d_sidx[d], tokens=[ann_tokens[i] for i in dl],
+        instance_tokens=[inst_tokens[i] for i in dl], detection_names=[det_names[i] for i in dl],
+        translation=trans[d], size_wlh=size[d], rotation=rot[d], velocity=vel[d],
+        attribute_names=[attrs[i] for i in dl], num_lidar_pts=n_lidar[d], num_radar_pts=n_radar[d],
+        visibility_tokens=[vis[i] for i in dl], rack_sample=k_sidx[k], rack_translation=r_trans[k],
+        rack_size_wlh=r_size[k], rack_rotation=r_rot[k],
+    )
+
+
+def load_annotations(tables: NuScenesTables, sample_tokens: Sequence[str]) -> dict[str, SampleAnnotations]:
+    """GT annotations (10 detection classes) and bicycle racks of each requested sample.
+
+    Returns a dict keyed by sample token in the order of `sample_tokens`. Dangling references and
+    malformed fields raise a one-line `UserError` naming the table, token and field.
+    """
+    f = load_annotations_flat(tables, sample_tokens)
+    n_samples = len(f.sample_tokens)
+    d_bounds = np.searchsorted(f.sample, np.arange(n_samples + 1))
+    k_bounds = np.searchsorted(f.rack_sample, np.arange(n_samples + 1))
 
     out: dict[str, SampleAnnotations] = {}
-    for s, tok in enumerate(order_tokens):
-        ii = d_order[d_bounds[s]:d_bounds[s + 1]]
-        kk = k_order[k_bounds[s]:k_bounds[s + 1]]
-        il = ii.tolist()
+    for s, tok in enumerate(f.sample_tokens):
+        a, b = int(d_bounds[s]), int(d_bounds[s + 1])
+        ka, kb = int(k_bounds[s]), int(k_bounds[s + 1])
         out[tok] = SampleAnnotations(
-            tokens=[ann_tokens[i] for i in il],
-            instance_tokens=[inst_tokens[i] for i in il],
-            detection_names=[det_names[i] for i in il],
-            translation=trans[ii],
-            size_wlh=size[ii],
-            rotation=rot[ii],
-            velocity=vel[ii],
-            attribute_names=[attrs[i] for i in il],
-            num_lidar_pts=n_lidar[ii],
-            num_radar_pts=n_radar[ii],
-            visibility_tokens=[vis[i] for i in il],
-            rack_translation=r_trans[kk],
-            rack_size_wlh=r_size[kk],
-            rack_rotation=r_rot[kk],
+            tokens=f.tokens[a:b],
+            instance_tokens=f.instance_tokens[a:b],
+            detection_names=f.detection_names[a:b],
+            translation=f.translation[a:b].copy(),
+            size_wlh=f.size_wlh[a:b].copy(),
+            rotation=f.rotation[a:b].copy(),
+            velocity=f.velocity[a:b].copy(),
+            attribute_names=f.attribute_names[a:b],
+            num_lidar_pts=f.num_lidar_pts[a:b].copy(),
+            num_radar_pts=f.num_radar_pts[a:b].copy(),
+            visibility_tokens=f.visibility_tokens[a:b],
+            rack_translation=f.rack_translation[ka:kb].copy(),
+            rack_size_wlh=f.rack_size_wlh[ka:kb].copy(),
+            rack_rotation=f.rack_rotation[ka:kb].copy(),
         )
     return out

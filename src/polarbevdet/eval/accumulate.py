@@ -24,8 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from polarbevdet.eval.boxes import NO_ATTRIBUTE, angle_diff, quaternion_yaw
-from polarbevdet.eval.config import RECALL_POINTS, TP_METRICS
+from polarbevdet.data.classes import CLASS_INDEX
+from polarbevdet.eval.boxes import NO_ATTRIBUTE, BoxArrays, angle_diff, quaternion_yaw
+from polarbevdet.eval.config import RECALL_POINTS, TP_METRICS, DetectionConfig
 
 PAIR_CHUNK = 4_000_000  # (prediction, GT) pairs evaluated per numpy chunk
 _SEQUENTIAL_BELOW = 512  # finish the greedy sequentially once this few edges are left after 4 rounds
@@ -197,3 +198,46 @@ def curves(is_tp: np.ndarray, scores: np.ndarray, npos: int,
             tmp = cummean(errors[m])
             tp_curves[m] = np.interp(conf_i[::-1], rev_conf, tmp[::-1])[::-1]
     return MetricCurves(recall=rec_interp, precision=prec_i, confidence=conf_i, tp_errors=tp_curves)
+
+
+def accumulate_all(gt: BoxArrays, pred: BoxArrays, cfg: DetectionConfig, tp_errors: bool = True,
+                   progress: bool = False) -> dict[tuple[str, float], MetricCurves]:
+    """MetricCurves of every (class, threshold) from filtered GT and predictions (same sample indexing).
+
+    GT rows must be sample-major (non-decreasing `sample`); prediction rows are in tie order.
+    """
+    out: dict[tuple[str, float], MetricCurves] = {}
+    ths = [float(t) for t in cfg.dist_ths]
+    max_th = max(ths)
+    from polarbevdet.utils.progress import progress as bar
+
+    names = bar(cfg.class_names, description="matching") if progress else cfg.class_names
+    for name in names:
+        c = CLASS_INDEX[name]
+        grows = np.flatnonzero(gt.label == c)
+        prows = np.flatnonzero(pred.label == c)
+        prows = prows[rank_order(pred.score[prows])]
+        npos = int(grows.shape[0])
+        scores = pred.score[prows]
+        cb = ClassBoxes(pred_sample=pred.sample[prows], pred_xy=pred.translation[prows, :2], pred_score=scores,
+                        gt_sample=gt.sample[grows], gt_xy=gt.translation[grows, :2], pred_rows=prows, gt_rows=grows)
+        if npos and prows.shape[0]:
+            er, eg, ed = candidate_edges(cb, max_th)
+        else:
+            er = eg = np.zeros(0, dtype=np.int64)
+            ed = np.zeros(0)
+        period = np.pi if name == "barrier" else 2 * np.pi
+        for th_raw, th in zip(cfg.dist_ths, ths):
+            if npos == 0:
+                out[(name, th_raw)] = MetricCurves.no_predictions()
+                continue
+            sel = ed < th
+            match = greedy_match(er[sel], eg[sel], prows.shape[0], npos)
+            is_tp = match >= 0
+            errs = mscores = None
+            if tp_errors and th_raw == cfg.dist_th_tp and is_tp.any():
+                ranks = np.flatnonzero(is_tp)
+                errs = pair_errors(pred, gt, prows[ranks], grows[match[ranks]], period)
+                mscores = scores[ranks]
+            out[(name, th_raw)] = curves(is_tp, scores, npos, errs, mscores)
+    return out

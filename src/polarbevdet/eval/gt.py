@@ -15,7 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
-from polarbevdet.data.annotations import load_annotations
+from polarbevdet.data.annotations import load_annotations_flat
 from polarbevdet.data.classes import ATTRIBUTES, CLASS_INDEX, LIDAR_CHANNEL
 from polarbevdet.data.tables import NuScenesTables
 from polarbevdet.errors import UserError
@@ -37,26 +37,18 @@ class Racks:
 
 def load_ground_truth(tables: NuScenesTables, sample_tokens: Sequence[str]) -> tuple[BoxArrays, Racks]:
     """GT boxes (10 classes) and bicycle racks of `sample_tokens`; `sample` indexes `sample_tokens`."""
-    ann = load_annotations(tables, sample_tokens)
-    parts, racks = [], []
-    for s, tok in enumerate(sample_tokens):
-        a = ann[tok]
-        n = len(a)
-        parts.append(BoxArrays(
-            sample=np.full(n, s, dtype=np.int64),
-            label=np.fromiter(map(CLASS_INDEX.__getitem__, a.detection_names), dtype=np.int64, count=n),
-            translation=a.translation, size=a.size_wlh, rotation=a.rotation, velocity=a.velocity,
-            attribute=np.fromiter(map(_ATTR_INDEX.__getitem__, a.attribute_names), dtype=np.int64, count=n),
-            score=np.full(n, -1.0), num_pts=a.num_lidar_pts + a.num_radar_pts,
-        ))
-        r = a.rack_translation.shape[0]
-        racks.append((np.full(r, s, dtype=np.int64), a.rack_translation, a.rack_size_wlh, a.rack_rotation))
-    gt = BoxArrays.concatenate(parts)
-    if racks:
-        rk = Racks(*(np.concatenate([r[i] for r in racks]) for i in range(4)))
-    else:
-        rk = Racks(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)))
-    return gt, rk
+    if len(set(sample_tokens)) != len(sample_tokens):
+        raise ValueError("sample_tokens must be unique")
+    a = load_annotations_flat(tables, sample_tokens)
+    n = len(a.tokens)
+    gt = BoxArrays(
+        sample=a.sample,
+        label=np.fromiter(map(CLASS_INDEX.__getitem__, a.detection_names), dtype=np.int64, count=n),
+        translation=a.translation, size=a.size_wlh, rotation=a.rotation, velocity=a.velocity,
+        attribute=np.fromiter(map(_ATTR_INDEX.__getitem__, a.attribute_names), dtype=np.int64, count=n),
+        score=np.full(n, -1.0), num_pts=a.num_lidar_pts + a.num_radar_pts,
+    )
+    return gt, Racks(a.rack_sample, a.rack_translation, a.rack_size_wlh, a.rack_rotation)
 
 
 def lidar_ego_translations(tables: NuScenesTables, sample_tokens: Sequence[str]) -> np.ndarray:

@@ -20,8 +20,9 @@ Per sample at most `max_boxes_per_sample` boxes. Sample tokens: a split sample m
 token the dataset does not know are errors; a known sample outside the split is ignored with one warning.
 An empty submission (no boxes at all) is valid.
 
-The fast path checks the whole file with a few C-level passes (`set(map(type, ...))`, numpy); only when it
-finds a problem does the slow per-box pass run, to name every violation.
+The fast path checks the whole file with a few C-level passes per field (`map(itemgetter)`,
+`set(map(type, ...))`, `np.fromiter`); only when it finds a problem does the slow per-box pass run, to name
+every violation.
 """
 
 from __future__ import annotations
@@ -79,31 +80,34 @@ class Predictions:
     warnings: list[str] = field(default_factory=list)
 
 
-def read_results_json(path: str | os.PathLike) -> tuple[bytes, Any]:
-    """The file's bytes and its parsed content. orjson when available; files with NaN/Infinity literals
-    (which orjson rejects, and which Python's json writes for NaN velocities) go through the standard library."""
+def parse_results_json(path: str | os.PathLike) -> Any:
+    """Parse with orjson when available; files with NaN/Infinity literals (which orjson rejects, and which
+    Python's json writes for NaN velocities) go through the standard library."""
     p = Path(path)
     if not p.is_file():
         raise UserError(f"results file {p}: not found")
     data = p.read_bytes()
     if _orjson is not None:
         try:
-            return data, _orjson.loads(data)
+            return _orjson.loads(data)
         except _orjson.JSONDecodeError:
             pass
     try:
-        return data, json.loads(data)
+        return json.loads(data)
     except (ValueError, UnicodeDecodeError) as exc:
         raise UserError(f"results file {p}: not valid JSON ({exc})") from None
-
-
-def parse_results_json(path: str | os.PathLike) -> Any:
-    return read_results_json(path)[1]
 
 
 # -- the per-box rules (slow path: names every violation) ---------------------------------------------------
 def _is_number(v: Any) -> bool:
     return type(v) in _NUMBER_TYPES
+
+
+def _finite(x: Any) -> bool:
+    try:
+        return math.isfinite(x)
+    except OverflowError:  # an integer beyond float range
+        return False
 
 
 def _numbers(v: Any, n: int) -> bool:
@@ -130,7 +134,7 @@ def box_violations(token: str, i: int, box: Any) -> list[str]:
     for name, n in (("translation", 3), ("size", 3), ("rotation", 4)):
         if name in box:
             v = box[name]
-            if not _numbers(v, n) or not all(math.isfinite(x) for x in v):
+            if not _numbers(v, n) or not all(_finite(x) for x in v):
                 bad(name, f"a list of {n} finite numbers")
             elif name == "size" and not all(x > 0 for x in v):
                 bad(name, "sizes (w, l, h) > 0")
@@ -138,7 +142,7 @@ def box_violations(token: str, i: int, box: Any) -> list[str]:
                 bad(name, "a non-zero quaternion (w, x, y, z)")
     if "velocity" in box:
         v = box["velocity"]
-        if not _numbers(v, 2) or any(math.isinf(x) for x in v):
+        if not _numbers(v, 2) or not all(_finite(x) or x != x for x in v):  # x != x: NaN
             bad("velocity", "a list of 2 numbers (vx, vy), each finite or NaN")
     if "detection_name" in box and not (type(box["detection_name"]) is str and box["detection_name"] in CLASS_INDEX):
         bad("detection_name", f"one of {', '.join(DETECTION_CLASSES)}")
@@ -146,15 +150,15 @@ def box_violations(token: str, i: int, box: Any) -> list[str]:
         bad("attribute_name", f"'' or one of {', '.join(ATTRIBUTES)}")
     if "detection_score" in box:
         s = box["detection_score"]
-        if not _is_number(s) or not math.isfinite(s) or s < 0:
+        if not _is_number(s) or not _finite(s) or s < 0:
             bad("detection_score", "a finite number >= 0")
     if "num_pts" in box:
         v = box["num_pts"]
-        if not (type(v) is int or (type(v) is float and math.isfinite(v) and v == int(v))):
+        if not (type(v) in _NUMBER_TYPES and _finite(v) and v == int(v) and abs(v) < 2 ** 53):
             bad("num_pts", "an integer")
     if "ego_translation" in box:
         v = box["ego_translation"]
-        if not _numbers(v, 3) or not all(math.isfinite(x) for x in v):
+        if not _numbers(v, 3) or not all(_finite(x) for x in v):
             bad("ego_translation", "a list of 3 finite numbers (or leave it out)")
     return out
 
@@ -181,49 +185,19 @@ def _all_violations(path: str, tokens: Sequence[str], lists: Sequence[Any], max_
 
 
 # -- fast path ----------------------------------------------------------------------------------------------
-def _rows(values: tuple[Any, ...] | list[Any], n: int, typed: bool) -> np.ndarray | None:
-    """`values` as an (N, n) float64 array if every entry is a list of n JSON numbers, else None.
-
-    `typed`: the caller has proven that no element is a string or a boolean (`_no_strays`); numpy's
-    conversion then only has to reject nested containers (and nulls, which become NaN for the caller's
-    finiteness checks)."""
+def _rows(values: list[Any], n: int) -> np.ndarray | None:
+    """`values` as an (N, n) float64 array if every entry is a list of n JSON numbers, else None."""
     if set(map(type, values)) != {list} or set(map(len, values)) != {n}:
         return None
-    if not typed and not set(map(type, chain.from_iterable(values))) <= _NUMBER_TYPES:
+    if not set(map(type, chain.from_iterable(values))) <= _NUMBER_TYPES:  # no str / bool / None / list
         return None
     try:
         return np.fromiter(chain.from_iterable(values), dtype=np.float64, count=n * len(values)).reshape(-1, n)
-    except (TypeError, ValueError):
+    except OverflowError:  # an integer beyond float range
         return None
 
 
-def _no_strays(raw: bytes, data: dict, ignored: list[str], flat: list[dict], n_keys: int) -> bool:
-    """Whether the file provably holds no string or boolean where the boxes need numbers, by counting bytes.
-
-    Every JSON string contributes two unescaped quote bytes, every boolean the bytes `true` / `false`. The
-    strings and booleans outside the evaluated boxes (meta, other top-level keys, ignored samples) are counted
-    by re-serialising them; inside the boxes the only strings are the keys and the 3 string fields (checked to
-    be strings). If the file's counts are exactly that, no number field can be a string or a boolean; any
-    other layout (extra string fields, \\u escapes, 'true' inside a token, ...) just takes the slow check.
-    """
-    if _orjson is None or b"\\u" in raw:  # no unicode escapes: then raw and re-serialised strings agree
-        return False
-    try:
-        other = _orjson.dumps({k: v for k, v in data.items() if k != "results"})
-        extra = _orjson.dumps([data["results"][t] for t in ignored])
-    except (TypeError, ValueError):
-        return False
-    quotes = other.count(b'"') + extra.count(b'"') + 2 + 2 * len(data["results"]) + 2 * n_keys + 6 * len(flat)
-    if raw.count(b'"') != quotes:
-        return False
-    return all(raw.count(lit) == other.count(lit) + extra.count(lit) for lit in (b"true", b"false"))
-
-
-_FIELDS = itemgetter(*_REQUIRED)
-
-
-def _boxes_fast(tokens: Sequence[str], lists: list[Any], max_boxes: int,
-                strays=None) -> BoxArrays | None:
+def _boxes_fast(tokens: Sequence[str], lists: list[Any], max_boxes: int) -> BoxArrays | None:
     """All boxes as arrays, or None if any rule is broken (the caller then names the violations)."""
     if set(map(type, lists)) - {list}:
         return None
@@ -236,19 +210,15 @@ def _boxes_fast(tokens: Sequence[str], lists: list[Any], max_boxes: int,
         return BoxArrays.empty()
     if set(map(type, flat)) != {dict}:
         return None
-    try:  # one C-level pass over the boxes, transposed into one tuple per field
-        stoks, trans, size, rot, vel, names, attrs, scores = zip(*map(_FIELDS, flat))
+    try:  # one C-level pass per field
+        stoks, trans, size, rot, vel, names, attrs, scores = (list(map(itemgetter(k), flat)) for k in _REQUIRED)
     except KeyError:
         return None
     n_keys = sum(map(len, flat))
-    typed = strays is not None and strays(flat, n_keys)
-    trans, size, rot, vel = _rows(trans, 3, typed), _rows(size, 3, typed), _rows(rot, 4, typed), _rows(vel, 2, typed)
+    trans, size, rot, vel = _rows(trans, 3), _rows(size, 3), _rows(rot, 4), _rows(vel, 2)
     if trans is None or size is None or rot is None or vel is None:
         return None
-    nan_vel = np.flatnonzero(np.isnan(vel).any(axis=1))
-    if typed and nan_vel.size and not all(type(x) is float for i in nan_vel.tolist() for x in flat[i]["velocity"]):
-        return None  # a null in a velocity (numpy made it NaN)
-    if stoks != tuple(chain.from_iterable(map(repeat, tokens, counts.tolist()))):
+    if stoks != list(chain.from_iterable(map(repeat, tokens, counts.tolist()))):
         return None
     if not (np.isfinite(trans).all() and np.isfinite(size).all() and np.isfinite(rot).all()):
         return None
@@ -260,7 +230,10 @@ def _boxes_fast(tokens: Sequence[str], lists: list[Any], max_boxes: int,
         return None
     if not set(map(type, scores)) <= _NUMBER_TYPES:
         return None
-    score = np.fromiter(scores, dtype=np.float64, count=n)
+    try:
+        score = np.fromiter(scores, dtype=np.float64, count=n)
+    except OverflowError:
+        return None
     if not np.isfinite(score).all() or not (score >= 0).all():
         return None
     num_pts = np.full(n, -1, dtype=np.int64)
@@ -272,13 +245,16 @@ def _boxes_fast(tokens: Sequence[str], lists: list[Any], max_boxes: int,
             idx, vals = zip(*given)
             if not set(map(type, vals)) <= _NUMBER_TYPES:
                 return None
-            v = np.array(vals, dtype=np.float64)
-            if not np.isfinite(v).all() or not (v == np.trunc(v)).all():
+            try:
+                v = np.array(vals, dtype=np.float64)
+            except OverflowError:
+                return None
+            if not np.isfinite(v).all() or not (v == np.trunc(v)).all() or not (np.abs(v) < 2 ** 53).all():
                 return None
             num_pts[list(idx)] = v.astype(np.int64)
         egos = [b["ego_translation"] for b in flat if "ego_translation" in b]
         if egos:
-            e = _rows(egos, 3, False)
+            e = _rows(egos, 3)
             if e is None or not np.isfinite(e).all():
                 return None
     return BoxArrays(
@@ -309,7 +285,7 @@ def load_results(
     the sample-table order).
     """
     path = str(path)
-    raw, data = read_results_json(path)
+    data = parse_results_json(path)
     if type(data) is not dict:
         raise UserError(f"results file {path}: expected a JSON object with 'meta' and 'results', "
                         f"got {type(data).__name__}")
@@ -338,8 +314,7 @@ def load_results(
                         f"(e.g. {', '.join(outside[:2])})")
     tokens = tuple(t for t in results if t in in_split) if predefined else tuple(split_tokens)
     lists = [results[t] for t in tokens]
-    boxes = _boxes_fast(tokens, lists, max_boxes_per_sample,
-                        strays=lambda flat, n_keys: _no_strays(raw, data, outside, flat, n_keys))
+    boxes = _boxes_fast(tokens, lists, max_boxes_per_sample)
     if boxes is None:
         raise _all_violations(path, tokens, lists, max_boxes_per_sample)
     return Predictions(boxes=boxes, sample_tokens=tokens, meta=data["meta"], warnings=warnings)

@@ -13,8 +13,9 @@ Three implementations, all pure PyTorch, CPU and CUDA, differentiable w.r.t. dep
   size B·N·D·Hf·Wf·C exists at any time (138 MB per sample at the paper's size); the largest temporaries are the
   output and its gradient. The sparsity structure (both A and Aᵀ in CSR) is a `PoolingPlan` that depends only on
   the geometry, built once by `make_plan` and cached by the view transformer.
-- `bev_pool_naive` (reference): materialise depth ⊗ context for every point, then `index_add_` into the cells.
-  Obviously correct, memory-hungry; tests check the fast path against it, gradients included.
+- `bev_pool_naive` (reference): materialise depth · context for every point inside the grid (P × C, ≈ 0.87 of
+  B·N·D·Hf·Wf·C on the paper's grid), then `index_add_` into the cells. Obviously correct, memory-hungry;
+  tests check the fast path against it (and against an explicit loop), gradients included.
 - `bev_pool_cumsum` (baseline for scripts/bench_pooling.py): the Lift-Splat-Shoot "cumsum trick" — materialise,
   sort by cell, cumulative sum, differences at interval ends, and the LSS backward (gradient of each point = the
   gradient of its interval's cell).
@@ -193,6 +194,8 @@ def bev_pool(depth: torch.Tensor, context: torch.Tensor, plan: PoolingPlan) -> t
     Computes in float32 for float16/bfloat16 inputs (and returns float32), otherwise in the inputs' dtype.
     """
     _check(depth, context, plan.depth_shape)
+    if plan.device != depth.device:
+        raise ValueError(f"the plan is on {plan.device}, the inputs on {depth.device} (use plan.to(device))")
     dtype = _compute_dtype(depth, context)
     b, n, c, h, w = context.shape
     feat = context.to(dtype).permute(0, 1, 3, 4, 2).reshape(b * n * h * w, c)  # B·N·Hf·Wf, C
@@ -202,19 +205,21 @@ def bev_pool(depth: torch.Tensor, context: torch.Tensor, plan: PoolingPlan) -> t
 
 
 def bev_pool_naive(depth: torch.Tensor, context: torch.Tensor, cells: torch.Tensor, grid_shape: tuple[int, int]) -> torch.Tensor:
-    """Reference splat: materialise every frustum feature, then index_add_ into its cell. Same I/O as `bev_pool`.
-
-    cells: (B, N, D, Hf, Wf) int64 cell index row·cols + col, -1 = outside the grid.
+    """Reference splat: materialise the frustum feature depth·context of every point inside the grid (P × C),
+    then `index_add_` it into its cell — the plain-PyTorch replacement of bev_pool_v2 (facts §1). Same I/O as
+    `bev_pool`; cells: (B, N, D, Hf, Wf) int64 cell index row·cols + col, -1 = outside the grid.
     """
     _check(depth, context, tuple(cells.shape))
     dtype = _compute_dtype(depth, context)
     b, n, c, h, w = context.shape
+    d = depth.shape[2]
     rows, cols = grid_shape
-    frustum_feat = depth.to(dtype).unsqueeze(-1) * context.to(dtype).permute(0, 1, 3, 4, 2).unsqueeze(2)  # B, N, D, Hf, Wf, C
-    sample = torch.arange(b, device=cells.device).view(b, 1, 1, 1, 1)
-    inside = cells >= 0  # B, N, D, Hf, Wf
-    target = (cells + sample * rows * cols)[inside]  # P
-    out = frustum_feat.new_zeros(b * rows * cols, c).index_add_(0, target, frustum_feat[inside])  # B·cells, C
+    p = (cells.reshape(-1) >= 0).nonzero().squeeze(1)  # P  flat index (b, n, d, h, w) of the points inside
+    pixel = (p // (d * h * w)) * (h * w) + p % (h * w)  # P  (b·N + n)·Hf·Wf + h·Wf + w
+    target = cells.reshape(-1)[p] + (p // (n * d * h * w)) * (rows * cols)  # P  b·rows·cols + cell
+    feat = context.to(dtype).permute(0, 1, 3, 4, 2).reshape(b * n * h * w, c)  # B·N·Hf·Wf, C
+    frustum_feat = depth.to(dtype).reshape(-1)[p].unsqueeze(1) * feat[pixel]  # P, C  (materialised)
+    out = frustum_feat.new_zeros(b * rows * cols, c).index_add_(0, target, frustum_feat)  # B·cells, C
     return out.view(b, rows, cols, c).permute(0, 3, 1, 2).contiguous()  # B, C, rows, cols
 
 

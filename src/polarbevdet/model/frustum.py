@@ -141,10 +141,15 @@ def frustum_to_bev(frustum: torch.Tensor, geometry: CameraGeometry) -> torch.Ten
     """
     m, t = _pixel_to_bev_affine(geometry)  # B, N, 3, 3 / B, N, 3
     f = frustum.to(device=m.device, dtype=torch.float64)  # ..., 3
-    uv1 = torch.cat([f[..., :2], torch.ones_like(f[..., :1])], dim=-1)  # ..., 3
     b, n = m.shape[:2]
-    rays = (uv1.reshape(-1, 3) @ m.reshape(b * n, 3, 3).transpose(1, 2))  # B·N, P, 3  (per metre of depth)
-    points = rays * f.reshape(1, -1, 3)[..., 2:] + t.reshape(b * n, 1, 3)  # B·N, P, 3
+    m_t, t = m.reshape(b * n, 3, 3).transpose(1, 2), t.reshape(b * n, 1, 1, 3)
+    if f.dim() == 4 and bool((f[..., :2] == f[:1, ..., :2]).all()):  # a frustum: the same pixels at every depth
+        uv = f[0, ..., :2].reshape(-1, 2)  # Hf·Wf, 2
+        rays = torch.cat([uv, torch.ones_like(uv[:, :1])], dim=1) @ m_t  # B·N, Hf·Wf, 3  (per metre of depth)
+        points = rays.unsqueeze(1) * f[..., 2].reshape(1, f.shape[0], -1, 1) + t  # B·N, D, Hf·Wf, 3
+    else:
+        uv1 = torch.cat([f[..., :2], torch.ones_like(f[..., :1])], dim=-1).reshape(-1, 3)  # P, 3
+        points = (uv1 @ m_t).unsqueeze(1) * f.reshape(1, 1, -1, 3)[..., 2:] + t  # B·N, 1, P, 3
     return points.reshape(b, n, *f.shape)
 
 
