@@ -157,5 +157,6 @@ def test_synthetic_equals_devkit(devkit_python, tmp_path):
     summary = prepare_data(root, "v1.0-synth", tmp_path / "out", tables_only=True)
     splits = json.loads((root / "v1.0-synth" / "splits.json").read_text())
     for name, scenes in splits.items():
+        name = next(n for n in summary["splits"] if splits[n] == scenes)  # duplicates are prepared once
         assert summary["splits"][name]["boxes"] == devkit_counts(dk, set(scenes))
         assert summary["splits"][name]["samples"] == sum(s["scene_name"] in scenes for s in dk["samples"])

@@ -287,7 +287,8 @@ def test_cli_default_dataroot_is_data_samples(tmp_path, capsys, monkeypatch):
     assert cli_main(["prepare-data", "--out", str(tmp_path / "o")]) == 0
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     splits = json.loads((repo_samples / version / "splits.json").read_text())
-    assert list(summary["splits"]) == list(splits)
+    distinct = [n for i, n in enumerate(splits) if all(splits[m] != splits[n] for m in list(splits)[:i])]
+    assert list(summary["splits"]) == distinct == ["train", "val"]  # synth_* duplicate train/val
     assert all(v["samples"] > 0 for v in summary["splits"].values())
     assert "car" in capsys.readouterr().out
     monkeypatch.setenv("POLARBEV_DATAROOT", str(tmp_path / "elsewhere"))

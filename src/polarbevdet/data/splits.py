@@ -96,11 +96,20 @@ def _version_matches(name: str, version: str | None) -> bool:
 
 
 def default_split_names(version: str, dataroot: str | os.PathLike | None = None) -> list[str]:
-    """Splits to prepare when none are named: those of `<version>/splits.json`, else the official ones."""
+    """Splits to prepare when none are named: those of `<version>/splits.json`, else the official ones.
+
+    A name whose scene list repeats an earlier name's exactly (the synthetic sets also carry `train`/`val`
+    as `synth_train`/`synth_val` for the devkit's custom-split path) is skipped: it would be the same file.
+    """
     if dataroot is not None:
         f = version_splits_file(dataroot, version)
         if f.is_file():
-            return list(parse_split_mapping(read_json_file(f, "splits file"), str(f)))
+            mapping = parse_split_mapping(read_json_file(f, "splits file"), str(f))
+            names: list[str] = []
+            for name, scenes in mapping.items():
+                if all(list(mapping[kept]) != list(scenes) for kept in names):
+                    names.append(name)
+            return names
     for suffix, names in DEFAULT_SPLITS_BY_SUFFIX.items():
         if version.endswith(suffix):
             return list(names)
@@ -150,7 +159,7 @@ def resolve_split_scenes(
     if not split_names:
         if version is None:
             raise UserError("no split named and no version given to pick the official splits")
-        split_names = list(version_file) if version_file else default_split_names(version)
+        split_names = default_split_names(version, tables.dataroot if tables is not None else None)
 
     official = official_splits()
     out = {}
