@@ -147,7 +147,8 @@ def memory_child(method: str, batch: int, device_name: str) -> dict:
         before = torch.cuda.memory_allocated(device)
         run(method, depth, context, cells, grid, struct, grad)
         torch.cuda.synchronize(device)
-        return {"peak_mib": (torch.cuda.max_memory_allocated(device) - before) / 2**20, "how": "cuda.max_memory_allocated"}
+        peak = (torch.cuda.max_memory_allocated(device) - before) / 2**20
+        return {"peak_mib": peak, "how": "cuda.max_memory_allocated"}
     try:
         run(method, depth, context, cells, grid, struct, grad)  # warm-up (lazy init, thread pools)
         before = _status_kib("VmRSS")
@@ -158,7 +159,8 @@ def memory_child(method: str, batch: int, device_name: str) -> dict:
     except OSError:  # no /proc/self/clear_refs: high-water mark of the whole process (an upper bound)
         before = _status_kib("VmRSS")
         run(method, depth, context, cells, grid, struct, grad)
-        return {"peak_mib": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024, "how": "ru_maxrss (upper bound)"}
+        peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+        return {"peak_mib": peak, "how": "ru_maxrss (upper bound)"}
 
 
 def measure_memory(method: str, batch: int, device: torch.device, threads: int) -> dict:

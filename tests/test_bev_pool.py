@@ -111,8 +111,9 @@ def test_plan_is_valid_csr_in_both_directions():
     cells = random_cells(shape, grid_shape, concentrated=True)
     plan = make_plan(cells, grid_shape)
     k = plan.num_pairs
-    torch.sparse_csr_tensor(plan.crow_a, plan.col_a, torch.ones(k), (plan.num_cells, plan.num_pixels), check_invariants=True)
-    torch.sparse_csr_tensor(plan.crow_t, plan.col_t, torch.ones(k), (plan.num_pixels, plan.num_cells), check_invariants=True)
+    size_a, size_t = (plan.num_cells, plan.num_pixels), (plan.num_pixels, plan.num_cells)
+    torch.sparse_csr_tensor(plan.crow_a, plan.col_a, torch.ones(k), size_a, check_invariants=True)
+    torch.sparse_csr_tensor(plan.crow_t, plan.col_t, torch.ones(k), size_t, check_invariants=True)
     # every point once, and pairs are exactly the distinct (cell, pixel) combinations
     assert sorted(plan.point_depth.tolist()) == (cells.reshape(-1) >= 0).nonzero().squeeze(1).tolist()
     b, n, d, h, w = shape
@@ -135,7 +136,8 @@ def test_empty_and_full_edge_cases():
     assert (depth.grad == 0).all() and (context.grad == 0).all()
     same = torch.zeros(shape, dtype=torch.int64)  # every point in cell 0
     out = bev_pool(depth, context, make_plan(same, grid_shape))
-    torch.testing.assert_close(out[0, :, 0, 0], (depth.unsqueeze(-1) * context.permute(0, 1, 3, 4, 2).unsqueeze(2)).sum((0, 1, 2, 3, 4)))
+    everything = depth.unsqueeze(-1) * context.permute(0, 1, 3, 4, 2).unsqueeze(2)  # B, N, D, H, W, C
+    torch.testing.assert_close(out[0, :, 0, 0], everything.sum((0, 1, 2, 3, 4)))
     assert out[0, :, 1:].abs().sum() == 0
 
 

@@ -88,7 +88,8 @@ def test_circular_upsample_commutes_with_roll_and_is_interpolation(scale):
     x = torch.randn((1, 3, 6, 12), generator=GEN)
     y = upsample_bev(x, scale, circular_azimuth=True)
     assert y.shape == (1, 3, 6 * scale, 12 * scale)
-    torch.testing.assert_close(upsample_bev(torch.roll(x, 2, -1), scale, circular_azimuth=True), torch.roll(y, 2 * scale, -1))
+    rolled = upsample_bev(torch.roll(x, 2, -1), scale, circular_azimuth=True)
+    torch.testing.assert_close(rolled, torch.roll(y, 2 * scale, -1))
     # away from the seam it is plain bilinear (align_corners=False) interpolation
     plain = F.interpolate(x, scale_factor=scale, mode="bilinear", align_corners=False)
     torch.testing.assert_close(y[..., scale:-scale], plain[..., scale:-scale])

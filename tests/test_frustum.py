@@ -94,7 +94,8 @@ def test_frustum_points_are_feature_cell_centres():
     assert inside.all()
     assert (row == torch.arange(16)[:, None]).all() and (col == torch.arange(44)[None, :]).all()
     # cell boundaries: pixel j·16 - 0.5 starts cell j; -0.5 - ε and W - 0.5 are outside
-    uv = torch.tensor([[-0.5, 0.0], [15.49, 0.0], [15.5, 0.0], [703.49, 255.49], [-0.51, 0.0], [703.5, 0.0], [0.0, 255.5]])
+    uv = torch.tensor([[-0.5, 0.0], [15.49, 0.0], [15.5, 0.0], [703.49, 255.49],  # inside
+                       [-0.51, 0.0], [703.5, 0.0], [0.0, 255.5]])  # outside
     r, c, ok = pixel_to_feature_cell(uv, (256, 704), (16, 44))
     assert c.tolist()[:4] == [0, 0, 1, 43] and r.tolist()[3] == 15 and ok.tolist() == [True] * 4 + [False] * 3
     # non-integer strides (tiny presets)
@@ -135,7 +136,8 @@ def test_round_trip_pixel_depth_bev_pixel():
     back = bev_to_pixels(bev, geom)
     torch.testing.assert_close(back, uvd.expand_as(back), atol=1e-8, rtol=0)
     # and BEV -> pixel -> BEV for points in front of each camera
-    again = frustum_to_bev(back[0, 0], CameraGeometry(geom.pix_T_cam[:1, :1], geom.post_T_img[:1, :1], geom.bev_T_cam[:1, :1]))
+    first = CameraGeometry(geom.pix_T_cam[:1, :1], geom.post_T_img[:1, :1], geom.bev_T_cam[:1, :1])
+    again = frustum_to_bev(back[0, 0], first)
     torch.testing.assert_close(again[0, 0], bev[0, 0], atol=1e-8, rtol=0)
 
 
@@ -154,7 +156,8 @@ def test_reference_rig_geometry_looks_like_nuscenes():
     assert axes[0, 0] > 0.99 and axes[3, 0] < -0.99
     # the image centre of CAM_FRONT lands near its principal point after resize 0.44 and bottom crop
     k_aug = g.post_T_img[0, 0] @ g.pix_T_cam[0, 0]
-    assert k_aug[0, 0] == pytest.approx(1266.417 * 0.44, rel=1e-4) and 300 < k_aug[0, 2] < 400 and 50 < k_aug[1, 2] < 120
+    assert k_aug[0, 0] == pytest.approx(1266.417 * 0.44, rel=1e-4)
+    assert 300 < k_aug[0, 2] < 400 and 50 < k_aug[1, 2] < 120
 
 
 # -- grids: torch vs numpy -------------------------------------------------------------------------
@@ -172,7 +175,8 @@ def adversarial_points(grid, n: int = 20000) -> np.ndarray:
         xs = grid.x_min + RNG.integers(-1, grid.n_x + 2, n) * grid.x_step
         ys = grid.y_min + RNG.integers(-1, grid.n_y + 2, n) * grid.y_step
         edges = np.c_[xs, ys, RNG.uniform(grid.z_min - 1, grid.z_max + 1, n)]
-        special = np.array([[grid.x_max, 0.0, 0.0], [grid.x_min, grid.y_min, 0.0], [0.0, 0.0, grid.z_max], [np.nan, 0.0, 0.0]])
+        special = np.array([[grid.x_max, 0.0, 0.0], [grid.x_min, grid.y_min, 0.0], [0.0, 0.0, grid.z_max],
+                            [np.nan, 0.0, 0.0]])
         extent = max(abs(grid.x_min), grid.x_max, abs(grid.y_min), grid.y_max) * 1.2
     rand = np.c_[RNG.uniform(-extent, extent, (n, 2)), RNG.uniform(grid.z_min - 2, grid.z_max + 2, n)]
     return np.concatenate([rand, edges, special])
@@ -187,8 +191,7 @@ def test_torch_cell_index_equals_numpy_reference_exactly(grid):
     np.testing.assert_array_equal(valid.numpy(), ref_valid)
     np.testing.assert_array_equal(row.numpy()[ref_valid], ref_row[ref_valid])
     np.testing.assert_array_equal(col.numpy()[ref_valid], ref_col[ref_valid])
-    flat = gt.flat_cell_index(grid, torch.from_numpy(pts).reshape(2, -1, 3) if len(pts) % 2 == 0 else torch.from_numpy(pts))
-    flat = flat.reshape(-1).numpy()
+    flat = gt.flat_cell_index(grid, torch.from_numpy(pts)[None]).reshape(-1).numpy()  # (1, P, 3): any leading shape
     np.testing.assert_array_equal(flat[ref_valid], ref_row[ref_valid] * grid.shape[1] + ref_col[ref_valid])
     assert (flat[~ref_valid] == -1).all()
     assert valid.sum() > len(pts) // 4  # the test exercises many valid points

@@ -90,7 +90,8 @@ def test_ring_of_identical_cameras_gives_identical_per_view_slices():
     base = reference_rig_geometry(1, channels=("CAM_FRONT",))
     offset = 0.41 * grid.azimuth_step
     bev_T_cam = torch.stack([rot_z(offset + i * 2 * math.pi / n) @ base.bev_T_cam[0, 0] for i in range(n)])[None]
-    ring = CameraGeometry(base.pix_T_cam.expand(1, n, 3, 3).clone(), base.post_T_img.expand(1, n, 3, 3).clone(), bev_T_cam)
+    ring = CameraGeometry(base.pix_T_cam.expand(1, n, 3, 3).clone(), base.post_T_img.expand(1, n, 3, 3).clone(),
+                          bev_T_cam)
     depth, context = random_inputs(1, 1)
     depth, context = depth.expand(1, n, *depth.shape[2:]), context.expand(1, n, *context.shape[2:])  # same "images"
     bev = vt(grid)(depth, context, ring)
@@ -196,7 +197,8 @@ def _points_in_boxes(pts, gt):
     d = pts[:, None, :] - gt.center_ego[None]  # P, M, 3
     c, s = np.cos(gt.yaw_ego), np.sin(gt.yaw_ego)
     lx, ly = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
-    inside = (np.abs(lx) <= gt.size_lwh[:, 0] / 2) & (np.abs(ly) <= gt.size_lwh[:, 1] / 2) & (np.abs(d[..., 2]) <= gt.size_lwh[:, 2] / 2)
+    half = gt.size_lwh / 2
+    inside = (np.abs(lx) <= half[:, 0]) & (np.abs(ly) <= half[:, 1]) & (np.abs(d[..., 2]) <= half[:, 2])
     return inside.any(1), inside.argmax(1)
 
 
@@ -282,7 +284,8 @@ def test_real_forward_pass_puts_each_boxes_features_in_its_cells(real_b):
         p_cam = transform_points(invert_transform(keyego_T_cam[n]), pts[has_box])
         uvw = p_cam @ (post @ rec.cameras[n].intrinsics).T
         front = p_cam[:, 2] > 0.5
-        row, col, inside = pixel_to_feature_cell(torch.from_numpy(uvw[:, :2] / np.where(front, uvw[:, 2], 1.0)[:, None]), IMAGE, FEAT)
+        uv = torch.from_numpy(uvw[:, :2] / np.where(front, uvw[:, 2], 1.0)[:, None])
+        row, col, inside = pixel_to_feature_cell(uv, IMAGE, FEAT)
         k = BINS.bin_index(torch.from_numpy(p_cam[:, 2]))
         for i in np.flatnonzero(front & inside.numpy() & (k >= 0).numpy()):
             r, c, z = int(row[i]), int(col[i]), float(p_cam[i, 2])

@@ -2,7 +2,8 @@
 
 Binning rule (docs/conventions.md): index = floor((value - lower) / step), cell centre = lower + (index + 0.5)·step.
 Polar: θ = atan2(y, x) wrapped to [-π, π) (θ = π exactly, i.e. atan2(+0, -1), goes to column 0, never dropped),
-column = floor((θ + π) / Δθ) clamped to N_θ - 1 (θ just below π can round up to N_θ), row = floor((r - r_min) / Δr).
+column = floor((θ + π) / Δθ) clamped to N_θ - 1 (θ just below π can round up to N_θ),
+row = floor((r - r_min) / Δr).
 
 Agreement with the numpy reference is exact, not approximate:
 - everything is computed in float64 whatever the input dtype (`cell_index(points)` equals the numpy

@@ -8,11 +8,11 @@ Three implementations, all pure PyTorch, CPU and CUDA, differentiable w.r.t. dep
 
 - `bev_pool` (fast, the default): a sparse matrix product. Points of the same (cell, pixel) pair are merged, giving
   a sparse matrix A (B·cells × B·N·Hf·Wf) whose value at (c, q) is the sum of the depths of pixel q's points in c;
-  then out = A @ F with F = context as (B·N·Hf·Wf, C). Backward: ∂F = Aᵀ @ G and, per pair, ∂A = ⟨G[c], F[q]⟩
-  (a sampled dense-dense product, `torch.sparse.sampled_addmm`), copied to every point of the pair. No tensor of
-  size B·N·D·Hf·Wf·C exists at any time (138 MB per sample at the paper's size); the largest temporaries are the
-  output and its gradient. The sparsity structure (both A and Aᵀ in CSR) is a `PoolingPlan` that depends only on
-  the geometry, built once by `make_plan` and cached by the view transformer.
+  then out = A @ F with F = context as (B·N·Hf·Wf, C). Backward: ∂F = Aᵀ @ G and, per pair,
+  ∂A = ⟨G[c], F[q]⟩ (a sampled dense-dense product, `torch.sparse.sampled_addmm`), copied to every point of the
+  pair. No tensor of size B·N·D·Hf·Wf·C exists at any time (138 MB per sample at the paper's size); the largest
+  temporaries are the output and its gradient. The sparsity structure (both A and Aᵀ in CSR) is a `PoolingPlan`
+  that depends only on the geometry, built once by `make_plan` and cached by the view transformer.
 - `bev_pool_naive` (reference): materialise depth · context for every point inside the grid (P × C, ≈ 0.87 of
   B·N·D·Hf·Wf·C on the paper's grid), then `index_add_` into the cells. Obviously correct, memory-hungry;
   tests check the fast path against it (and against an explicit loop), gradients included.
@@ -180,8 +180,8 @@ class _SparseSplat(torch.autograd.Function):
                 a_t = _csr(plan.crow_t, plan.col_t, vals_t, (plan.num_pixels, plan.num_cells))
                 grad_feat = a_t @ grad_out  # B·N·Hf·Wf, C
             if ctx.needs_input_grad[0]:
-                mask = _csr(plan.crow_t, plan.col_t, vals_t, (plan.num_pixels, plan.num_cells))  # values ignored: beta=0
-                grad_pairs = torch.sparse.sampled_addmm(mask, feat, grad_out.t(), beta=0.0).values()  # K: ⟨F[q], G[c]⟩
+                mask = _csr(plan.crow_t, plan.col_t, vals_t, (plan.num_pixels, plan.num_cells))  # values unused
+                grad_pairs = torch.sparse.sampled_addmm(mask, feat, grad_out.t(), beta=0.0).values()  # K: F[q]·G[c]
                 b, n, d, h, w = plan.depth_shape
                 grad_depth = feat.new_zeros(b * n * d * h * w)
                 grad_depth[plan.point_depth] = grad_pairs[plan.point_pair]  # each point once: no accumulation
@@ -204,7 +204,9 @@ def bev_pool(depth: torch.Tensor, context: torch.Tensor, plan: PoolingPlan) -> t
     return out.view(b, rows, cols, c).permute(0, 3, 1, 2).contiguous()  # B, C, rows, cols
 
 
-def bev_pool_naive(depth: torch.Tensor, context: torch.Tensor, cells: torch.Tensor, grid_shape: tuple[int, int]) -> torch.Tensor:
+def bev_pool_naive(
+    depth: torch.Tensor, context: torch.Tensor, cells: torch.Tensor, grid_shape: tuple[int, int]
+) -> torch.Tensor:
     """Reference splat: materialise the frustum feature depth·context of every point inside the grid (P × C),
     then `index_add_` it into its cell — the plain-PyTorch replacement of bev_pool_v2 (facts §1). Same I/O as
     `bev_pool`; cells: (B, N, D, Hf, Wf) int64 cell index row·cols + col, -1 = outside the grid.
@@ -218,7 +220,8 @@ def bev_pool_naive(depth: torch.Tensor, context: torch.Tensor, cells: torch.Tens
     pixel = (p // (d * h * w)) * (h * w) + p % (h * w)  # P  (b·N + n)·Hf·Wf + h·Wf + w
     target = cells.reshape(-1)[p] + (p // (n * d * h * w)) * (rows * cols)  # P  b·rows·cols + cell
     feat = context.to(dtype).permute(0, 1, 3, 4, 2).reshape(b * n * h * w, c)  # B·N·Hf·Wf, C
-    frustum_feat = depth.to(dtype).reshape(-1)[p].unsqueeze(1) * feat[pixel]  # P, C  (materialised)
+    # index_select rather than [] indexing: its backward is index_add_, not the much slower index_put_(accumulate)
+    frustum_feat = depth.to(dtype).reshape(-1).index_select(0, p).unsqueeze(1) * feat.index_select(0, pixel)  # P, C
     out = frustum_feat.new_zeros(b * rows * cols, c).index_add_(0, target, frustum_feat)  # B·cells, C
     return out.view(b, rows, cols, c).permute(0, 3, 1, 2).contiguous()  # B, C, rows, cols
 
@@ -267,7 +270,11 @@ class _QuickCumsum(torch.autograd.Function):
 
 
 def bev_pool_cumsum(
-    depth: torch.Tensor, context: torch.Tensor, cells: torch.Tensor, grid_shape: tuple[int, int], order: CumsumOrder | None = None
+    depth: torch.Tensor,
+    context: torch.Tensor,
+    cells: torch.Tensor,
+    grid_shape: tuple[int, int],
+    order: CumsumOrder | None = None,
 ) -> torch.Tensor:
     """Lift-Splat-Shoot's cumsum trick (baseline). Same I/O as `bev_pool_naive`; `order` = cached `cumsum_order`."""
     _check(depth, context, tuple(cells.shape))
@@ -276,7 +283,8 @@ def bev_pool_cumsum(
     b, n, c, h, w = context.shape
     rows, cols = grid_shape
     feat = context.to(dtype).permute(0, 1, 3, 4, 2).reshape(b * n * h * w, c)  # B·N·Hf·Wf, C
-    x = depth.to(dtype).reshape(-1)[order.point_depth, None] * feat[order.point_pixel]  # P, C  (materialised)
+    x = depth.to(dtype).reshape(-1).index_select(0, order.point_depth).unsqueeze(1)  # P, 1
+    x = x * feat.index_select(0, order.point_pixel)  # P, C  (materialised, sorted by cell)
     x = _QuickCumsum.apply(x, order.ranks)  # U, C
     kept = torch.ones_like(order.ranks, dtype=torch.bool)
     kept[:-1] = order.ranks[1:] != order.ranks[:-1]
@@ -291,7 +299,9 @@ def _compute_dtype(depth: torch.Tensor, context: torch.Tensor) -> torch.dtype:
 
 def _check(depth: torch.Tensor, context: torch.Tensor, depth_shape: tuple[int, ...]) -> None:
     if tuple(depth.shape) != tuple(depth_shape):
-        raise ValueError(f"depth has shape {tuple(depth.shape)}, the plan/cells expect (B, N, D, Hf, Wf) = {tuple(depth_shape)}")
+        raise ValueError(f"depth has shape {tuple(depth.shape)}, the plan/cells expect (B, N, D, Hf, Wf) = "
+                         f"{tuple(depth_shape)}")
     b, n, _, h, w = depth_shape
     if context.dim() != 5 or (context.shape[0], context.shape[1], context.shape[3], context.shape[4]) != (b, n, h, w):
-        raise ValueError(f"context has shape {tuple(context.shape)}, expected (B, N, C, Hf, Wf) with B, N, Hf, Wf = {b}, {n}, {h}, {w}")
+        raise ValueError(f"context has shape {tuple(context.shape)}, expected (B, N, C, Hf, Wf) with "
+                         f"B, N, Hf, Wf = {b}, {n}, {h}, {w}")

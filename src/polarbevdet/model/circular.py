@@ -47,7 +47,7 @@ def pad_bev(
         return F.pad(x, (left, right, top, bottom))
     width = x.shape[-1]
     if max(left, right) > width:
-        raise ValueError(f"circular padding of {max(left, right)} columns needs at least as many columns, map has {width}")
+        raise ValueError(f"circular padding of {max(left, right)} columns needs as many columns, the map has {width}")
     parts = [x[..., width - left:]] if left else []
     parts.append(x)
     if right:

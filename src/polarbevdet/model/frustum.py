@@ -135,9 +135,9 @@ def _pixel_to_bev_affine(geometry: CameraGeometry) -> tuple[torch.Tensor, torch.
 def frustum_to_bev(frustum: torch.Tensor, geometry: CameraGeometry) -> torch.Tensor:
     """Frustum (D, Hf, Wf, 3) of (u, v, d) -> points (B, N, D, Hf, Wf, 3) in the BEV frame, float64.
 
-    Undoes the image augmentation (post_T_img⁻¹), back-projects (u₀·d, v₀·d, d) with pix_T_cam⁻¹, then applies
-    bev_T_cam (camera → key ego → origin shift → BDA): paper eq. 1 with T⁻¹ = bev_T_cam. Any leading shape
-    (..., 3) of (u, v, d) works and gives (B, N, ..., 3).
+    Undoes the image augmentation (post_T_img⁻¹), back-projects (u₀·d, v₀·d, d) with pix_T_cam⁻¹, then
+    applies bev_T_cam (camera → key ego → origin shift → BDA): paper eq. 1 with T⁻¹ = bev_T_cam. Any leading
+    shape (..., 3) of (u, v, d) works and gives (B, N, ..., 3).
     """
     m, t = _pixel_to_bev_affine(geometry)  # B, N, 3, 3 / B, N, 3
     f = frustum.to(device=m.device, dtype=torch.float64)  # ..., 3
@@ -171,7 +171,8 @@ def bev_to_pixels(points: torch.Tensor, geometry: CameraGeometry) -> torch.Tenso
 def _check_sizes(image_size, feature_size) -> tuple[tuple[int, int], tuple[int, int]]:
     (h, w), (hf, wf) = (int(image_size[0]), int(image_size[1])), (int(feature_size[0]), int(feature_size[1]))
     if min(h, w, hf, wf) <= 0 or hf > h or wf > w:
-        raise ValueError(f"image_size (H, W) = {image_size} and feature_size (Hf, Wf) = {feature_size} are inconsistent")
+        raise ValueError(f"image_size (H, W) = {image_size} and feature_size (Hf, Wf) = {feature_size} "
+                         "are inconsistent")
     return (h, w), (hf, wf)
 
 
@@ -180,7 +181,9 @@ def reference_rig_geometry(
     *,
     image_size: tuple[int, int] = (256, 704),
     log: str = "n015-2018-07-24-11-22-45+0800",
-    channels: tuple[str, ...] = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"),
+    channels: tuple[str, ...] = (
+        "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"
+    ),
     source_size: tuple[int, int] = (900, 1600),
 ) -> CameraGeometry:
     """Geometry of a real nuScenes camera rig (package resource camera_calibrations.json), test-time augmented.
@@ -196,7 +199,8 @@ def reference_rig_geometry(
     scale = w / source_size[1]
     crop_top = source_size[0] * scale - h  # bottom crop
     # pixel-centre convention: u' = s·(u + ½) - ½ - crop
-    post = torch.tensor([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5 - crop_top], [0, 0, 1]], dtype=torch.float64)
+    post = torch.tensor([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5 - crop_top], [0, 0, 1]],
+                        dtype=torch.float64)
     pix, bev = [], []
     for ch in channels:
         if (log, ch) not in calib:
