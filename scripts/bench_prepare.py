@@ -176,8 +176,10 @@ def timed(*a):
 S.load_annotations_flat = timed
 summary = prepare_data(sys.argv[1], sys.argv[2], sys.argv[3], splits="train,val", tables_only=True)
 w2, c2 = time.perf_counter(), time.process_time()
-print(json.dumps({"import_s": w1 - w0, "seconds": w2 - w1, "cpu_s": c2 - c1, "phases": phases,
-                  "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+kids = resource.getrusage(resource.RUSAGE_CHILDREN)  # the forked GT-columns child: its CPU counts too
+print(json.dumps({"import_s": w1 - w0, "seconds": w2 - w1, "cpu_s": c2 - c1 + kids.ru_utime + kids.ru_stime,
+                  "child_cpu_s": kids.ru_utime + kids.ru_stime, "child_rss_mib": kids.ru_maxrss / 1024,
+                  "phases": phases, "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                   "samples": {k: v["samples"] for k, v in summary["splits"].items()},
                   "boxes": sum(sum(v["boxes"].values()) for v in summary["splits"].values())}))
 """
@@ -264,10 +266,13 @@ def main() -> None:
         table.add_column(col, justify="left" if col in ("step", "note") else "right")
     table.add_row("ours: prepare_data, all of it", f"{ours['seconds']:.1f}", f"{ours['cpu_s']:.1f}",
                   f"{ours['rss_mib']:,.0f}", ", ".join(f"{k} {v:,}" for k, v in ours["samples"].items()))
-    table.add_row("  of which: parse + index the 13 tables", f"{parse['seconds']:.1f}", f"{parse['cpu_s']:.1f}", "",
+    if ours.get("child_cpu_s"):
+        table.add_row("  of which: forked child (sample_annotation -> GT columns)", "", f"{ours['child_cpu_s']:.1f}",
+                      f"{ours['child_rss_mib']:,.0f}", "in parallel with the parent; CPU included above")
+    table.add_row("  parse + index the 13 tables (in-process, for reference)", f"{parse['seconds']:.1f}", f"{parse['cpu_s']:.1f}", "",
                   "separate run (orjson)" if _has_orjson() else "separate run (json; pip install orjson)")
     for name, (w, c) in ours["phases"].items():
-        table.add_row(f"  of which: {name}", f"{w:.1f}", f"{c:.1f}", "", "category, attribute, velocity rule")
+        table.add_row(f"  of which: {name}", f"{w:.1f}", f"{c:.1f}", "", "parent: wait for + select the columns")
     table.add_row(f"ours: load_infos({biggest})", f"{load['open_s']:.3f}", "", f"{load['rss_mib']:,.0f}",
                   f"{load['samples']:,} samples, {load['boxes']:,} boxes, memory-mapped")
     table.add_row(f"ours: rebuild {load['records']:,} SampleRecords", f"{load['records_s']:.2f}", "", "",

@@ -20,11 +20,11 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from polarbevdet.data.annotations import load_annotations_flat
+from polarbevdet.data.annotations import AnnotationColumns, load_annotations_flat
 from polarbevdet.data.classes import CAMERA_CHANNELS, CLASS_INDEX, LIDAR_CHANNEL
 from polarbevdet.data.records import CameraRecord, GTBoxes, LidarRecord, SampleRecord
 from polarbevdet.data.tables import NuScenesTables, check_relative_name, gc_paused
@@ -155,9 +155,10 @@ def _select(tables: NuScenesTables, scenes: Sequence[str] | None) -> _Selection:
     return _Selection(sample_recs, scene_names, picked)
 
 
-def _gt_boxes(tables: NuScenesTables, tokens: list[str], key_global_T_ego: np.ndarray) -> list[GTBoxes]:
+def _gt_boxes(tables: NuScenesTables, tokens: list[str], key_global_T_ego: np.ndarray,
+              columns: AnnotationColumns | None = None) -> list[GTBoxes]:
     """GT of each sample in its key-frame ego frame (vectorised over all boxes of all samples)."""
-    fa = load_annotations_flat(tables, tokens)  # sample-major; `tokens` are unique, so fa.sample_tokens == tokens
+    fa = load_annotations_flat(tables, tokens, columns)  # sample-major; `tokens` are unique, so fa.sample_tokens == tokens
     counts = np.bincount(fa.sample, minlength=len(tokens)).astype(np.int64)
     bounds = np.concatenate([[0], np.cumsum(counts)])
     trans = fa.translation.reshape(-1, 3)
@@ -234,6 +235,7 @@ def load_samples(
     scenes: Sequence[str] | None = None,
     check_files: bool = True,
     tables: NuScenesTables | None = None,
+    annotations: "AnnotationColumns | Callable[[], AnnotationColumns | None] | None" = None,
 ) -> list[SampleRecord]:
     """Key-frame samples of the given scene names (all scenes if None), in sample-table order.
 
@@ -242,14 +244,17 @@ def load_samples(
     key-frame LIDAR_TOP record; the 6 cameras are required too unless
     `check_files=False` (evaluation-only dataroots may hold LIDAR_TOP alone), in which case a record
     lists the cameras present, in CAMERA_CHANNELS order. With `check_files`, sensor files the tables name
-    but the disk lacks are a `UserError` listing the first few. `tables` reuses already parsed tables.
+    but the disk lacks are a `UserError` listing the first few. `tables` reuses already parsed tables;
+    `annotations`: the `annotation_columns` of these tables (or a function returning them or None, called
+    when the GT is needed), so that table `sample_annotation` is not read here.
     """
     with gc_paused(), ProgressSteps(total=5, description="building samples (stages)") as bar:
         # millions of acyclic records: the cyclic collector would only rescan them
-        return _load_samples(dataroot, version, scenes, check_files, tables, bar)
+        return _load_samples(dataroot, version, scenes, check_files, tables, bar, annotations)
 
 
-def _load_samples(dataroot, version, scenes, check_files, tables, bar: ProgressSteps) -> list[SampleRecord]:
+def _load_samples(dataroot, version, scenes, check_files, tables, bar: ProgressSteps,
+                  annotations=None) -> list[SampleRecord]:
     if tables is None:
         tables = NuScenesTables(dataroot, version)
     root = tables.dataroot
@@ -328,7 +333,8 @@ def _load_samples(dataroot, version, scenes, check_files, tables, bar: ProgressS
     starts = np.searchsorted(np.asarray(slots, dtype=np.int64) // _NUM_SLOTS, np.arange(n + 1))
     key_pose = global_T_ego[starts[:-1]] if n else np.zeros((0, 4, 4))
     tokens = [r["token"] for r in sel.sample_recs]
-    gts = _gt_boxes(tables, tokens, key_pose)
+    columns = annotations() if callable(annotations) else annotations
+    gts = _gt_boxes(tables, tokens, key_pose, columns)
     bar.advance()
 
     for arr in (ego_T_sensor_u, intr_u, global_T_ego):

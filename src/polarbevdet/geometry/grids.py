@@ -46,12 +46,14 @@ class PolarGrid:
 
     def to_polar(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Cartesian (..., 2) -> (θ ∈ [-π, π), r)."""
+        xy = np.asarray(xy, dtype=np.float64)
         theta = np.arctan2(xy[..., 1], xy[..., 0])
         theta = np.where(theta >= math.pi, theta - 2 * math.pi, theta)
         return theta, np.hypot(xy[..., 0], xy[..., 1])
 
     def cell_index(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """points (N, 3) in the BEV frame -> (row, col, valid). Invalid = outside radius or height range."""
+        points = np.asarray(points, dtype=np.float64)  # the reference always bins in float64
         theta, r = self.to_polar(points[:, :2])
         col = np.floor((theta + math.pi) / self.azimuth_step).astype(np.int64)
         col = np.clip(col, 0, self.n_azimuth - 1)  # θ = π - ε may round to N_θ
@@ -96,6 +98,7 @@ class CartesianGrid:
 
     def cell_index(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """points (N, 3) in the BEV frame -> (row, col, valid)."""
+        points = np.asarray(points, dtype=np.float64)  # the reference always bins in float64
         col = np.floor((points[:, 0] - self.x_min) / self.x_step).astype(np.int64)
         row = np.floor((points[:, 1] - self.y_min) / self.y_step).astype(np.int64)
         z = points[:, 2]
