@@ -18,7 +18,7 @@ def register(app: typer.Typer) -> None:
     @app.command("eval")
     def evaluate(
         results: Optional[Path] = typer.Option(
-            None, "--results", help="nuScenes results JSON ({'meta': ..., 'results': {sample_token: [boxes]}})."),
+            None, "--results", help="nuScenes results JSON ({'meta': ..., 'results': {sample_token: \\[boxes]}})."),
         dataroot: Optional[Path] = typer.Option(
             None, "--dataroot", help="nuScenes dataroot (holds <version>/). Default: the embedded data_samples/."),
         version: Optional[str] = typer.Option(
@@ -27,7 +27,7 @@ def register(app: typer.Typer) -> None:
             ..., "--split", help="split to score: a predefined nuScenes split (val, mini_val, ...; the devkit's "
                                  "version check applies), a name of <version>/splits.json, or a name of --split-file."),
         split_file: Optional[Path] = typer.Option(
-            None, "--split-file", help='JSON {"name": [scene names]}: evaluate its split --split (custom split).'),
+            None, "--split-file", help='JSON {"name": \\[scene names]}: evaluate its split --split (custom split).'),
         out: Path = typer.Option(..., "--out", help="folder for metrics_summary.json, per_class.csv (and "
                                                      "distance_breakdown.csv)."),
         distance_bins: Optional[str] = typer.Option(
