@@ -272,7 +272,7 @@ def main() -> None:
     table.add_row("  parse + index the 13 tables (in-process, for reference)", f"{parse['seconds']:.1f}", f"{parse['cpu_s']:.1f}", "",
                   "separate run (orjson)" if _has_orjson() else "separate run (json; pip install orjson)")
     for name, (w, c) in ours["phases"].items():
-        table.add_row(f"  of which: {name}", f"{w:.1f}", f"{c:.1f}", "", "parent: wait for + select the columns")
+        table.add_row(f"  of which: {name}", f"{w:.1f}", f"{c:.1f}", "", "parent: select from the columns")
     table.add_row(f"ours: load_infos({biggest})", f"{load['open_s']:.3f}", "", f"{load['rss_mib']:,.0f}",
                   f"{load['samples']:,} samples, {load['boxes']:,} boxes, memory-mapped")
     table.add_row(f"ours: rebuild {load['records']:,} SampleRecords", f"{load['records_s']:.2f}", "", "",

@@ -13,20 +13,25 @@ Rules (spec `nuscenes_detection_eval.md` §2, as nuscenes-devkit 1.2.0 `load_gt`
   one-sided limit 1.5 s; strictly larger time difference -> NaN; neither -> NaN), x and y only;
 - order: within a sample, the order of the `sample_annotation` table (the devkit's `sample['anns']`).
 
+Fast path (module `polarbevdet.data.annotation_columns`, used by `prepare-data`): with msgspec installed, a well-formed
+`sample_annotation` table is decoded into slotted structs under a strict schema and turned into columns for
+the whole table (prev/next linked through sorted numeric keys of the hex tokens); anything the schema or the
+checks do not accept sends the caller to the general path above, which gives the same boxes and the
+one-line errors. `load_annotations_flat(..., columns=)` then only selects.
+
 Imports numpy only (no torch): the metric must start fast.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from itertools import chain
-from operator import attrgetter, itemgetter
+from operator import itemgetter
 from typing import Any, Sequence
 
 import numpy as np
 
-from polarbevdet.data.classes import ATTRIBUTES, BICYCLE_RACK_CATEGORY, CATEGORY_TO_DETECTION, DETECTION_CLASSES
-from polarbevdet.data.tables import NuScenesTables, gc_paused
+from polarbevdet.data.classes import ATTRIBUTES, BICYCLE_RACK_CATEGORY, CATEGORY_TO_DETECTION
+from polarbevdet.data.tables import NuScenesTables
 from polarbevdet.errors import UserError
 
 # devkit `box_velocity(max_time_diff=1.5)`; doubled for a centred difference.
@@ -265,7 +270,7 @@ def _velocities(tables: NuScenesTables, recs: list[dict], trans: np.ndarray) -> 
 
 
 def load_annotations_flat(tables: NuScenesTables, sample_tokens: Sequence[str],
-                          columns: "AnnotationColumns | None" = None) -> FlatAnnotations:
+                          columns: Any = None) -> FlatAnnotations:
     """The annotations of all requested samples as flat arrays, sample-major (see `load_annotations`).
 
     `columns`: the `annotation_columns` of the same tables; the result is then selected from them
@@ -276,7 +281,9 @@ def load_annotations_flat(tables: NuScenesTables, sample_tokens: Sequence[str],
         want.setdefault(tok, len(want))
     order_tokens = list(want)
     if columns is not None:
-        return _select_columns(tables, columns, order_tokens)
+        from polarbevdet.data.annotation_columns import select_columns
+
+        return select_columns(tables, columns, order_tokens)
     inst_class = _instance_classes(tables)
     attr_names = {a["token"]: a.get("name") for a in tables.table("attribute") if isinstance(a, dict)}
 
@@ -373,183 +380,3 @@ def load_annotations(tables: NuScenesTables, sample_tokens: Sequence[str]) -> di
             rack_rotation=f.rack_rotation[ka:kb].copy(),
         )
     return out
-
-
-# -- fast path: every annotation of a well-formed table as columns ---------------------------------------
-RACK_LABEL = -2  # `AnnotationColumns.label` of a bicycle rack
-
-
-@dataclass
-class AnnotationColumns:
-    """The detection-class and bicycle-rack annotations of the whole `sample_annotation` table, in table
-    order, as columns (`annotation_columns`); `load_annotations_flat(..., columns=)` selects from them."""
-
-    sample_row: np.ndarray  # N int64  row of the annotation's sample in table `sample`
-    label: np.ndarray  # N int64  index into DETECTION_CLASSES, or RACK_LABEL
-    tokens: list[str]  # N
-    instance_tokens: list[str]  # N
-    attribute_names: list[str]  # N
-    visibility_tokens: list[str]  # N
-    translation: np.ndarray  # N, 3
-    size_wlh: np.ndarray  # N, 3
-    rotation: np.ndarray  # N, 4
-    velocity: np.ndarray  # N, 2  devkit box_velocity rule (as `_velocities`)
-    num_lidar_pts: np.ndarray  # N int64
-    num_radar_pts: np.ndarray  # N int64
-
-
-def _records(path, struct_type):
-    """The records of a table decoded into `struct_type` (msgspec), or None if msgspec is absent or any
-    record does not fit the strict schema (the general path then reads the table and names the problem)."""
-    try:
-        import msgspec
-    except ImportError:
-        return None
-    try:
-        with open(path, "rb") as f:
-            return msgspec.json.decode(f.read(), type=list[struct_type])
-    except (OSError, msgspec.DecodeError, msgspec.ValidationError):
-        return None
-
-
-def _struct_types():
-    import msgspec
-
-    class Ann(msgspec.Struct, gc=False):
-        token: str
-        sample_token: str
-        instance_token: str
-        visibility_token: str
-        attribute_tokens: list[str]
-        translation: tuple[float, float, float]
-        size: tuple[float, float, float]
-        rotation: tuple[float, float, float, float]
-        prev: str
-        next: str
-        num_lidar_pts: int
-        num_radar_pts: int
-
-    return Ann
-
-
-def annotation_columns(dataroot, version: str) -> AnnotationColumns | None:
-    with gc_paused():  # millions of acyclic objects: the cyclic collector would only rescan them
-        return _annotation_columns(dataroot, version)
-
-
-def _annotation_columns(dataroot, version: str) -> AnnotationColumns | None:
-    """`AnnotationColumns` of `<dataroot>/<version>/`, or None when the fast path does not apply.
-
-    The fast path (msgspec, strict schema, vectorised) covers well-formed tables only: every record has
-    every field with the right type, every reference resolves, every token is unique, every attribute
-    name is one of the 8. For anything else it returns None and the
-    caller uses the general path, which gives the same results and the one-line errors. The small tables
-    are read through `NuScenesTables` (same checks as the general path)."""
-    try:
-        Ann = _struct_types()
-    except ImportError:
-        return None
-    from pathlib import Path
-
-    tables = NuScenesTables(dataroot, version)
-    try:
-        samples = tables.table("sample")
-        sample_row = tables.index("sample")
-        inst_class = _instance_classes(tables)
-        attr_names = {a["token"]: a.get("name") for a in tables.table("attribute") if isinstance(a, dict)}
-        ts = [s.get("timestamp") for s in samples]
-    except UserError:
-        return None
-    if not set(map(type, ts)) <= {int}:
-        return None
-    recs = _records(Path(tables.table_dir) / "sample_annotation.json", Ann)
-    if recs is None:
-        return None
-    n = len(recs)
-    g = lambda f: list(map(attrgetter(f), recs))  # noqa: E731
-    tokens = g("token")
-    index = dict(zip(tokens, range(n)))
-    if len(index) != n or "" in index:
-        return None
-    index[""] = -1  # no neighbour
-    try:
-        rows = np.fromiter(map(sample_row.__getitem__, map(attrgetter("sample_token"), recs)), np.int64, count=n)
-        classes = list(map(inst_class.__getitem__, map(attrgetter("instance_token"), recs)))
-        prev = np.fromiter(map(index.__getitem__, map(attrgetter("prev"), recs)), np.int64, count=n)
-        nxt = np.fromiter(map(index.__getitem__, map(attrgetter("next"), recs)), np.int64, count=n)
-    except KeyError:  # a dangling reference
-        return None
-    del index
-    code = {c: i for i, c in enumerate(DETECTION_CLASSES)}
-    code[_RACK], code[None] = RACK_LABEL, -1
-    label = np.array(list(map(code.__getitem__, classes)), dtype=np.int64)
-    keep = np.flatnonzero(label != -1)
-    kl = keep.tolist()
-    kept = [recs[i] for i in kl]
-    del recs
-    attrs = []
-    for t in map(attrgetter("attribute_tokens"), kept):
-        if len(t) > 1:
-            return None
-        attrs.append(attr_names.get(t[0]) if t else "")
-    if not set(attrs) <= _ATTRIBUTE_SET | {""}:
-        return None
-    tokens = [tokens[i] for i in kl]
-    inst = list(map(attrgetter("instance_token"), kept))
-    vis = list(map(attrgetter("visibility_token"), kept))
-
-    def floats(field: str, width: int) -> np.ndarray:
-        flat = np.fromiter(chain.from_iterable(map(attrgetter(field), kept)), dtype=np.float64, count=width * len(kept))
-        return flat.reshape(len(kept), width)
-
-    def ints(field: str) -> np.ndarray:
-        return np.fromiter(map(attrgetter(field), kept), dtype=np.int64, count=len(kept))
-
-    # Velocity, the rule of `_velocities`: neighbours share the instance, hence are kept too.
-    trans = floats("translation", 3)
-    ts_all = np.asarray(ts, dtype=np.int64)[rows]  # n  sample timestamp of every annotation
-    prev, nxt, rows_k = prev[keep], nxt[keep], rows[keep]
-    has_prev, has_next = prev >= 0, nxt >= 0
-    pos_k = np.full(n, -1, dtype=np.int64)
-    pos_k[keep] = np.arange(len(keep))
-    if (pos_k[prev[has_prev]] < 0).any() or (pos_k[nxt[has_next]] < 0).any():
-        return None  # a neighbour of another category: left to the general path
-    own_ts = ts_all[keep]
-    first_t, first_ts = trans.copy(), own_ts.copy()
-    last_t, last_ts = trans.copy(), own_ts.copy()
-    first_t[has_prev] = trans[pos_k[prev[has_prev]]]
-    first_ts[has_prev] = ts_all[prev[has_prev]]
-    last_t[has_next] = trans[pos_k[nxt[has_next]]]
-    last_ts[has_next] = ts_all[nxt[has_next]]
-    pos_diff = last_t - first_t
-    time_diff = 1e-6 * last_ts.astype(np.float64) - 1e-6 * first_ts.astype(np.float64)
-    limit = np.where(has_prev & has_next, 2.0 * VELOCITY_MAX_TIME_DIFF, VELOCITY_MAX_TIME_DIFF)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        vel = pos_diff[:, :2] / time_diff[:, None]
-    vel[(~has_prev & ~has_next) | (time_diff > limit)] = np.nan
-    return AnnotationColumns(
-        sample_row=rows_k, label=label[keep], tokens=tokens, instance_tokens=inst, attribute_names=attrs,
-        visibility_tokens=vis, translation=trans, size_wlh=floats("size", 3), rotation=floats("rotation", 4),
-        velocity=vel, num_lidar_pts=ints("num_lidar_pts"), num_radar_pts=ints("num_radar_pts"))
-
-
-def _select_columns(tables: NuScenesTables, c: AnnotationColumns, order_tokens: list[str]) -> FlatAnnotations:
-    sample_index = tables.index("sample")
-    want_of_row = np.full(len(tables.table("sample")), -1, dtype=np.int64)
-    want_of_row[[sample_index[t] for t in order_tokens]] = np.arange(len(order_tokens))
-    sel = want_of_row[c.sample_row]  # N  position among the requested samples, -1 if not requested
-    det = np.flatnonzero((sel >= 0) & (c.label >= 0))
-    d = det[np.argsort(sel[det], kind="stable")]
-    rack = np.flatnonzero((sel >= 0) & (c.label == RACK_LABEL))
-    k = rack[np.argsort(sel[rack], kind="stable")]
-    dl = d.tolist()
-    names = [DETECTION_CLASSES[i] for i in c.label[d].tolist()]
-    return FlatAnnotations(
-        sample_tokens=order_tokens, sample=sel[d], tokens=[c.tokens[i] for i in dl],
-        instance_tokens=[c.instance_tokens[i] for i in dl], detection_names=names,
-        translation=c.translation[d], size_wlh=c.size_wlh[d], rotation=c.rotation[d], velocity=c.velocity[d],
-        attribute_names=[c.attribute_names[i] for i in dl], num_lidar_pts=c.num_lidar_pts[d],
-        num_radar_pts=c.num_radar_pts[d], visibility_tokens=[c.visibility_tokens[i] for i in dl],
-        rack_sample=sel[k], rack_translation=c.translation[k], rack_size_wlh=c.size_wlh[k],
-        rack_rotation=c.rotation[k],
-    )

@@ -13,20 +13,15 @@ exactly as it was (absent if it did not exist).
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
-import struct
-import sys
-import traceback
-import warnings
 import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from polarbevdet.data.annotations import AnnotationColumns, annotation_columns
+from polarbevdet.data.annotation_columns import AnnotationColumnsLoader
 from polarbevdet.data.classes import DETECTION_CLASSES, TABLE_NAMES
 from polarbevdet.data.infos import info_path, save_infos
 from polarbevdet.data.records import SampleRecord
@@ -93,113 +88,6 @@ def load_tables_with_progress(tables: NuScenesTables, skip: Sequence[str] = ()) 
     return tables
 
 
-_ARRAYS = ("sample_row", "label", "translation", "size_wlh", "rotation", "velocity", "num_lidar_pts", "num_radar_pts")
-_STRINGS = ("tokens", "instance_tokens", "attribute_names", "visibility_tokens")
-
-
-def _fork_enabled() -> bool:
-    """As `polarbevdet.eval.background`: not without `os.fork`, with POLARBEV_PREPARE_FORK=0, or once torch
-    is imported (a process with OpenMP/CUDA state is not forked)."""
-    if not hasattr(os, "fork") or os.environ.get("POLARBEV_PREPARE_FORK", "1").strip() == "0":
-        return False
-    return "torch" not in sys.modules
-
-
-class AnnotationColumnsLoader:
-    """`annotation_columns(dataroot, version)` started now, delivered by `result()` (None: general path).
-
-    With fork (see `_fork_enabled`), a child parses `sample_annotation` (most of the bytes of the tables)
-    and builds the columns while the parent reads the other tables, then sends back only numpy arrays and
-    newline-joined token columns (an 8-byte length, a JSON header, raw bytes; no pickle) and leaves with
-    `os._exit`, so its millions of records are never freed one by one. Otherwise it runs in-process."""
-
-    def __init__(self, dataroot: str | os.PathLike, version: str) -> None:
-        self._pid: int | None = None
-        self._value: AnnotationColumns | None = None
-        if not _fork_enabled():
-            self._value = annotation_columns(dataroot, version)
-            return
-        r, w = os.pipe()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)  # Python >= 3.12: fork with threads
-            pid = os.fork()
-        if pid == 0:  # pragma: no cover - the child (measured by the parent's tests)
-            try:
-                os.close(r)
-                with os.fdopen(w, "wb") as f:
-                    self._send(f, dataroot, version)
-            finally:
-                os._exit(0)
-        os.close(w)
-        self._pid, self._r = pid, r
-
-    @staticmethod
-    def _send(f, dataroot, version) -> None:
-        try:
-            c, error = annotation_columns(dataroot, version), None
-        except BaseException:
-            c, error = None, traceback.format_exc()
-        arrays = [] if c is None else [np.ascontiguousarray(getattr(c, n)) for n in _ARRAYS]
-        texts = [] if c is None else ["\n".join(getattr(c, n)).encode() for n in _STRINGS]
-        if c is not None and any(t.count(b"\n") != max(len(c.tokens) - 1, 0) for t in texts):
-            c, arrays, texts = None, [], []  # a string with a newline: the general path
-        header = json.dumps({"error": error, "ok": c is not None, "n": 0 if c is None else len(c.tokens),
-                             "arrays": [[a.dtype.str, list(a.shape)] for a in arrays],
-                             "texts": [len(t) for t in texts]}).encode()
-        f.write(struct.pack("<Q", len(header)) + header)
-        for a in arrays:
-            f.write(memoryview(a).cast("B") if a.size else b"")
-        for t in texts:
-            f.write(t)
-
-    def result(self) -> AnnotationColumns | None:
-        if self._pid is None:
-            return self._value
-        try:
-            with os.fdopen(self._r, "rb") as f:
-                (n,) = struct.unpack("<Q", _read_exact(f, 8))
-                header = json.loads(_read_exact(f, n))
-                if header["error"]:
-                    raise RuntimeError("annotation columns failed in the child process:\n" + header["error"])
-                if not header["ok"]:
-                    self._value = None
-                    return None
-                vals: dict[str, Any] = {}
-                for name, (dtype, shape) in zip(_ARRAYS, header["arrays"]):
-                    dt = np.dtype(dtype)
-                    vals[name] = np.frombuffer(_read_exact(f, int(np.prod(shape)) * dt.itemsize), dt).reshape(shape)
-                for name, size in zip(_STRINGS, header["texts"]):
-                    text = _read_exact(f, size).decode()
-                    vals[name] = text.split("\n") if header["n"] else []
-                self._value = AnnotationColumns(**vals)
-        finally:
-            os.waitpid(self._pid, 0)
-            self._pid = None
-        return self._value
-
-    def cancel(self) -> None:
-        """Stop the child if it is still running (the parent failed, or no longer needs it)."""
-        if self._pid is not None:
-            import signal
-
-            try:
-                os.kill(self._pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            os.waitpid(self._pid, 0)
-            os.close(self._r)
-            self._pid = None
-
-
-def _read_exact(f, n: int) -> bytearray:
-    buf = bytearray(n)
-    view, got = memoryview(buf), 0
-    while got < n:
-        k = f.readinto(view[got:])
-        if not k:
-            raise RuntimeError("annotation columns: the child process ended early")
-        got += k
-    return buf
 
 
 def _install(tmp: Path, out: Path) -> None:

@@ -17,6 +17,8 @@ File names are checked lexically (`tables.check_relative_name`) and, with `check
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +26,10 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from polarbevdet.data.annotations import AnnotationColumns, load_annotations_flat
+from polarbevdet.data.annotations import load_annotations_flat
+
+if TYPE_CHECKING:  # the columnar fast path is optional
+    from polarbevdet.data.annotation_columns import AnnotationColumns
 from polarbevdet.data.classes import CAMERA_CHANNELS, CLASS_INDEX, LIDAR_CHANNEL
 from polarbevdet.data.records import CameraRecord, GTBoxes, LidarRecord, SampleRecord
 from polarbevdet.data.tables import NuScenesTables, check_relative_name, gc_paused

@@ -1,0 +1,67 @@
+"""The columnar fast path of the GT annotations equals the general (reference) path, in-process and forked."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import DATA_SAMPLES, REPO
+from polarbevdet.data.annotation_columns import annotation_columns
+from polarbevdet.data.annotations import load_annotations_flat
+from polarbevdet.data.tables import NuScenesTables
+
+pytest.importorskip("msgspec")
+
+
+def _roots(realgt_minival: Path, real_a: Path) -> list[tuple[Path, str]]:
+    return [(realgt_minival, "v1.0-mini"), (real_a, "v1.0-mini"), (DATA_SAMPLES, "v1.0-synth")]
+
+
+def test_fast_columns_equal_the_general_path(realgt_minival, real_a):
+    for root, version in _roots(realgt_minival, real_a):
+        tables = NuScenesTables(root, version)
+        tokens = [s["token"] for s in tables.table("sample")]
+        columns = annotation_columns(root, version)
+        assert columns is not None, f"fast path refused the well-formed tables of {root}"
+        fast = load_annotations_flat(tables, tokens, columns=columns)
+        ref = load_annotations_flat(NuScenesTables(root, version), tokens)
+        for name in ref.__dataclass_fields__:
+            a, b = getattr(fast, name), getattr(ref, name)
+            if isinstance(b, np.ndarray):
+                assert a.dtype == b.dtype and a.shape == b.shape, (root, name)
+                np.testing.assert_array_equal(a, b, err_msg=f"{root}: {name}")  # NaN == NaN here
+            else:
+                assert a == b, (root, name)
+
+
+def test_fast_path_refuses_malformed_tables(tmp_path, realgt_minival):
+    import shutil
+
+    root = tmp_path / "bad"
+    shutil.copytree(realgt_minival, root)
+    path = root / "v1.0-mini" / "sample_annotation.json"
+    records = json.loads(path.read_text())
+    records[3]["next"] = "0" * 32  # dangling: the general path must produce the one-line error
+    path.write_text(json.dumps(records))
+    assert annotation_columns(root, "v1.0-mini") is None
+
+
+def test_forked_prepare_writes_the_same_files(tmp_path, realgt_minival):
+    """prepare-data forks a child for sample_annotation when torch is not imported (as in the CLI)."""
+    code = ("import sys; from polarbevdet.data.prepare import prepare_data; "
+            "prepare_data(sys.argv[1], 'v1.0-mini', sys.argv[2], splits='mini_val', tables_only=True); "
+            "assert 'torch' not in sys.modules")
+    outs = {}
+    for fork in ("1", "0"):
+        out = tmp_path / f"out{fork}"
+        env = {**os.environ, "POLARBEV_PREPARE_FORK": fork, "POLARBEV_PROGRESS": "0"}
+        subprocess.run([sys.executable, "-c", code, str(realgt_minival), str(out)], check=True, env=env, cwd=REPO)
+        outs[fork] = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert outs["1"].keys() == outs["0"].keys() == {"infos_mini_val.npz", "summary.json"}
+    assert outs["1"] == outs["0"]
