@@ -43,14 +43,14 @@ def register(app: typer.Typer) -> None:
         from polarbevdet.eval.evaluate import evaluate_results
         from polarbevdet.eval.report import print_report, write_report
         from polarbevdet.eval.results import ResultsValidationError
-        from polarbevdet.eval.split import default_dataroot, default_version
+        from polarbevdet.data.dataroot import default_dataroot, detect_version
 
         if results is None:
             raise UserError("--results: give the nuScenes results JSON to evaluate")
         cfg = DetectionConfig.load(config) if config is not None else DetectionConfig.default()
         bins = parse_distance_bins(distance_bins) if distance_bins is not None else None
         root = dataroot if dataroot is not None else default_dataroot()
-        ver = version if version is not None else default_version(root)
+        ver = version if version is not None else detect_version(root)
         try:
             result = evaluate_results(results, root, ver, split, split_file=split_file, cfg=cfg, distance_bins=bins)
         except ResultsValidationError as exc:

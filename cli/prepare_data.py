@@ -28,7 +28,8 @@ def register(app: typer.Typer) -> None:
         """Convert a nuScenes dataroot into one info file per split and print the per-class summary."""
         from rich.console import Console
 
-        from polarbevdet.data.prepare import default_dataroot, detect_version, prepare_data as run, summary_table
+        from polarbevdet.data.dataroot import default_dataroot, detect_version
+        from polarbevdet.data.prepare import prepare_data as run, summary_table
         from polarbevdet.errors import UserError
 
         if splits is not None and split_file is not None:

@@ -276,7 +276,7 @@ def test_progress_bar(monkeypatch, capsys):
 
 def test_cli_default_dataroot_is_data_samples(tmp_path, capsys, monkeypatch):
     """`polarbev prepare-data --out DIR` alone prepares the embedded data_samples/ (its splits.json)."""
-    from polarbevdet.data.prepare import default_dataroot, detect_version
+    from polarbevdet.data.dataroot import default_dataroot, detect_version
 
     monkeypatch.delenv("POLARBEV_DATAROOT", raising=False)
     repo_samples = Path(__file__).resolve().parents[1] / "data_samples"

@@ -21,13 +21,13 @@ STEPS = 20
 
 @pytest.fixture(scope="module")
 def data_samples():
-    from polarbevdet.eval.split import default_version
+    from polarbevdet.data.dataroot import detect_version
 
     if not DATA_SAMPLES.is_dir() or not any(DATA_SAMPLES.iterdir()):
         if os.environ.get("CI"):
             pytest.fail(f"{DATA_SAMPLES} is missing or empty")
         pytest.skip(f"{DATA_SAMPLES} not generated yet")
-    return DATA_SAMPLES, default_version(DATA_SAMPLES)
+    return DATA_SAMPLES, detect_version(DATA_SAMPLES)
 
 
 @pytest.fixture

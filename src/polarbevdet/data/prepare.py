@@ -32,40 +32,6 @@ from polarbevdet.errors import UserError
 from polarbevdet.utils.atomic import write_json_atomic
 from polarbevdet.utils.progress import ProgressSteps, progress
 
-DEFAULT_VERSION = "v1.0-synth"
-
-
-def _version_folders(root: Path) -> list[str]:
-    return sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "sample.json").is_file())
-
-
-def default_dataroot() -> Path:
-    """$POLARBEV_DATAROOT, else the source checkout's embedded `data_samples/`, else ./data_samples."""
-    env = os.environ.get("POLARBEV_DATAROOT", "").strip()
-    if env:
-        return Path(env)
-    import polarbevdet
-
-    candidates = [Path(polarbevdet.__file__).resolve().parents[2] / "data_samples", Path.cwd() / "data_samples"]
-    for c in candidates:
-        if c.is_dir() and _version_folders(c):
-            return c
-    raise UserError(f"no --dataroot given and no data_samples/ with a version folder found (looked in "
-                    f"{candidates[0]} and {candidates[1]}); it ships with the source checkout, or pass --dataroot")
-
-
-def detect_version(dataroot: str | os.PathLike) -> str:
-    """The only version folder (one holding sample.json) of `dataroot`, else v1.0-synth if present."""
-    root = Path(dataroot)
-    if not root.is_dir():
-        raise UserError(f"dataroot {root}: folder not found")
-    found = _version_folders(root)
-    if len(found) == 1:
-        return found[0]
-    if DEFAULT_VERSION in found:
-        return DEFAULT_VERSION
-    what = f"several version folders ({', '.join(found)})" if found else "no version folder with sample.json"
-    raise UserError(f"dataroot {root}: {what}; pass --version")
 
 
 def count_boxes(samples: Sequence[SampleRecord]) -> dict[str, int]:

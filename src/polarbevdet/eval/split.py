@@ -24,7 +24,6 @@ from polarbevdet.data.splits import OFFICIAL_SPLIT_VERSION_SUFFIX, official_spli
 from polarbevdet.data.tables import NuScenesTables, read_json_file
 from polarbevdet.errors import UserError
 
-DEFAULT_VERSION = "v1.0-synth"  # the version of the embedded data_samples/
 
 
 @dataclass(frozen=True)
@@ -33,35 +32,6 @@ class EvalSplit:
     predefined: bool  # the devkit's predefined-split path (ties follow the results file's key order)
     sample_tokens: tuple[str, ...]  # sample-table order
     source: str  # where the scene list came from (for messages)
-
-
-def default_dataroot() -> Path:
-    """$POLARBEV_DATAROOT, else the source checkout's data_samples/, else ./data_samples."""
-    env = os.environ.get("POLARBEV_DATAROOT", "").strip()
-    if env:
-        return Path(env)
-    import polarbevdet
-
-    candidates = [Path(polarbevdet.__file__).resolve().parents[2] / "data_samples", Path.cwd() / "data_samples"]
-    for c in candidates:
-        if c.is_dir() and any(p.is_dir() and (p / "sample.json").is_file() for p in c.iterdir()):
-            return c
-    raise UserError(f"no --dataroot given and no data_samples/ with a version folder found "
-                    f"(looked in {candidates[0]} and {candidates[1]}); pass --dataroot")
-
-
-def default_version(dataroot: str | os.PathLike) -> str:
-    """The only version folder of `dataroot` (one holding sample.json), else v1.0-synth if present."""
-    root = Path(dataroot)
-    if not root.is_dir():
-        raise UserError(f"dataroot {root}: folder not found")
-    found = sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "sample.json").is_file())
-    if len(found) == 1:
-        return found[0]
-    if DEFAULT_VERSION in found:
-        return DEFAULT_VERSION
-    what = f"several version folders ({', '.join(found)})" if found else "no version folder holding sample.json"
-    raise UserError(f"dataroot {root}: {what}; pass --version")
 
 
 def _version_check(name: str, tables: NuScenesTables) -> None:
