@@ -234,8 +234,10 @@ def test_lidar_depth_agrees_with_rendered_depth(one_sample):
         front = pc[:, 2] > 1.0
         uvw = pc[front] @ k.T
         u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
-        ok = (u >= 0) & (u < TINY.resolution[0]) & (v >= 0) & (v < TINY.resolution[1])
-        rows, cols = v[ok].astype(int), u[ok].astype(int)
+        # integer pixel coordinates are pixel centres: pixel (r, c) covers [c - 0.5, c + 0.5) x [r - 0.5, r + 0.5)
+        cols_f, rows_f = np.floor(u + 0.5), np.floor(v + 0.5)
+        ok = (cols_f >= 0) & (cols_f < TINY.resolution[0]) & (rows_f >= 0) & (rows_f < TINY.resolution[1])
+        rows, cols = rows_f[ok].astype(int), cols_f[ok].astype(int)
         rd, z = out["renders"][ch].depth[rows, cols], pc[front][ok, 2]
         # the camera may see a nearer object (it looks from elsewhere), but never through a LiDAR surface
         behind.append(rd > z * 1.05 + 0.1)

@@ -4,7 +4,8 @@ Vectorised numpy; no ray tracing of every pixel against every box. Each visible 
 the pixels inside its screen rectangle map to face coordinates by one homography: with the face
 P(a, b) = C0 + a E1 + b E2 in the camera frame, pixel ~ K [E1 E2 C0] (a, b, 1)^T, and the camera depth is
 affine in (a, b). The ground is the plane z = 0, intersected per pixel with one affine map of the pixel
-grid. Pixel (row i, column j) samples the ray through (u, v) = (j + 0.5, i + 0.5) of the intrinsics K.
+grid. Pixel (row i, column j) samples the ray through (u, v) = (j, i) of the intrinsics K: integer pixel
+coordinates are pixel centres (docs/conventions.md), as every consumer of the images assumes.
 
 Face preparation (culling, splitting, homographies) is in `faces.py`. Outputs per camera: the RGB image,
 the depth (camera z) of every pixel (inf for sky), the id of the object
@@ -50,8 +51,8 @@ class Renderer:
     def __init__(self, world: SceneWorld, width: int, height: int) -> None:
         self.world = world
         self.width, self.height = width, height
-        self.us = np.arange(width, dtype=np.float32) + np.float32(0.5)
-        self.vs = np.arange(height, dtype=np.float32) + np.float32(0.5)
+        self.us = np.arange(width, dtype=np.float32)  # pixel centres (docs/conventions.md)
+        self.vs = np.arange(height, dtype=np.float32)
         self.pixel_index = np.arange(width * height, dtype=np.int64).reshape(height, width)
         self.u_grid = np.broadcast_to(self.us[None, :], (height, width)).reshape(-1).copy()
         self.v_grid = np.broadcast_to(self.vs[:, None], (height, width)).reshape(-1).copy()
@@ -276,7 +277,7 @@ class Renderer:
         local = np.arange(f.size) - np.repeat(np.cumsum(n) - n, n)
         yy = rect[f, 0] + local // ww[f]
         xx = rect[f, 2] + local % ww[f]
-        u, v = xx.astype(np.float32) + np.float32(0.5), yy.astype(np.float32) + np.float32(0.5)
+        u, v = xx.astype(np.float32), yy.astype(np.float32)  # pixel centres
         h = hi.reshape(-1, 9)
         with np.errstate(divide="ignore", invalid="ignore"):
             z = np.float32(1.0) / (h[f, 6] * u + h[f, 7] * v + h[f, 8])  # the depth (see _draw_face)
