@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import struct
-import sys
 import traceback
 import warnings
 import operator
@@ -36,6 +35,7 @@ from polarbevdet.data.annotations import (
 from polarbevdet.data.classes import DETECTION_CLASSES
 from polarbevdet.data.tables import NuScenesTables, gc_paused
 from polarbevdet.errors import UserError
+from polarbevdet.utils.forked import fork_allowed, kill_child, read_exact
 
 
 _KEEP_ALIVE: list = []  # what a child parsed: freed by os._exit, not one object at a time
@@ -311,11 +311,8 @@ def select_columns(tables: NuScenesTables, c: AnnotationColumns, order_tokens: l
 
 
 def _fork_enabled() -> bool:
-    """As `polarbevdet.eval.background`: not without `os.fork`, with POLARBEV_PREPARE_FORK=0, or once torch
-    is imported (a process with OpenMP/CUDA state is not forked)."""
-    if not hasattr(os, "fork") or os.environ.get("POLARBEV_PREPARE_FORK", "1").strip() == "0":
-        return False
-    return "torch" not in sys.modules
+    """As the metric's loader: not without `os.fork`, with POLARBEV_PREPARE_FORK=0, or once torch is imported."""
+    return fork_allowed("POLARBEV_PREPARE_FORK")
 
 
 def _write_columns(f, columns: dict[str, Any] | None, error: str | None = None) -> None:
@@ -421,25 +418,9 @@ class AnnotationColumnsLoader:
     def cancel(self) -> None:
         """Stop the child if it is still running (the parent failed, or no longer needs it)."""
         if self._pid is not None:
-            import signal
-
-            try:
-                os.kill(self._pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            os.waitpid(self._pid, 0)
-            os.close(self._r)
+            kill_child(self._pid, self._r)
             self._pid = None
 
 
 def _read_exact(f, n: int) -> bytearray:
-    buf = bytearray(n)
-    view, got = memoryview(buf), 0
-    while got < n:
-        k = f.readinto(view[got:])
-        if not k:
-            raise RuntimeError("annotation columns: a child process ended early")
-        got += k
-    return buf
-
-
+    return read_exact(f, n, "annotation columns")

@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import os
 import struct
-import sys
 import traceback
 import warnings
 from typing import Any, Callable, Sequence
@@ -25,17 +24,15 @@ import numpy as np
 
 from polarbevdet.errors import UserError
 from polarbevdet.eval.boxes import BoxArrays
+from polarbevdet.utils.forked import fork_allowed, kill_child, read_exact
 from polarbevdet.eval.results import Predictions, ResultsValidationError, load_results
 
 _FIELDS = ("sample", "label", "translation", "size", "rotation", "velocity", "attribute", "score", "num_pts")
 
 
 def fork_enabled() -> bool:
-    """Fork by default, except without `os.fork`, with POLARBEV_EVAL_FORK=0, or once torch is imported
-    (a process with CUDA / OpenMP state, e.g. inference before the evaluation, is not forked)."""
-    if not hasattr(os, "fork") or os.environ.get("POLARBEV_EVAL_FORK", "1").strip() == "0":
-        return False
-    return "torch" not in sys.modules
+    """Fork by default, except without `os.fork`, with POLARBEV_EVAL_FORK=0, or once torch is imported."""
+    return fork_allowed("POLARBEV_EVAL_FORK")
 
 
 def _encode(pred: Predictions | None, error: dict | None) -> tuple[bytes, list[np.ndarray]]:
@@ -69,15 +66,7 @@ def _child(w: int, load: Callable[[], Predictions]) -> None:
 
 
 def _read_exact(f, n: int) -> bytearray:
-    buf = bytearray(n)
-    view = memoryview(buf)
-    got = 0
-    while got < n:
-        k = f.readinto(view[got:])
-        if not k:
-            raise RuntimeError("results loader: the child process ended early")
-        got += k
-    return buf
+    return read_exact(f, n, "results loader")
 
 
 def _decode(f) -> Predictions:
@@ -134,12 +123,5 @@ class ResultsLoader:
     def cancel(self) -> None:
         """Stop the child (when the parent fails before it needs the predictions)."""
         if self._pid is not None:
-            import signal
-
-            try:
-                os.kill(self._pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            os.waitpid(self._pid, 0)
-            os.close(self._r)
+            kill_child(self._pid, self._r)
             self._pid = None
