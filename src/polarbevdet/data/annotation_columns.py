@@ -16,7 +16,6 @@ import json
 import os
 import struct
 import traceback
-import warnings
 import operator
 from itertools import chain
 from dataclasses import dataclass
@@ -35,7 +34,7 @@ from polarbevdet.data.annotations import (
 from polarbevdet.data.classes import DETECTION_CLASSES
 from polarbevdet.data.tables import NuScenesTables, gc_paused
 from polarbevdet.errors import UserError
-from polarbevdet.utils.forked import fork_allowed, kill_child, read_exact
+from polarbevdet.utils.forked import fork_allowed, kill_child, read_exact, spawn
 
 
 _KEEP_ALIVE: list = []  # what a child parsed: freed by os._exit, not one object at a time
@@ -387,15 +386,7 @@ class AnnotationColumnsLoader:
         if not _fork_enabled():
             self._value = annotation_columns(dataroot, version)
             return
-        r, w = os.pipe()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)  # Python >= 3.12: fork with threads
-            pid = os.fork()
-        if pid == 0:
-            os.close(r)
-            _columns_child(w, dataroot, version)
-        os.close(w)
-        self._pid, self._r = pid, r
+        self._pid, self._r = spawn(lambda w: _columns_child(w, dataroot, version))
 
     def result(self) -> AnnotationColumns | None:
         if self._pid is None:

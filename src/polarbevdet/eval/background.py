@@ -17,14 +17,13 @@ import json
 import os
 import struct
 import traceback
-import warnings
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from polarbevdet.errors import UserError
 from polarbevdet.eval.boxes import BoxArrays
-from polarbevdet.utils.forked import fork_allowed, kill_child, read_exact
+from polarbevdet.utils.forked import fork_allowed, kill_child, read_exact, spawn
 from polarbevdet.eval.results import Predictions, ResultsValidationError, load_results
 
 _FIELDS = ("sample", "label", "translation", "size", "rotation", "velocity", "attribute", "score", "num_pts")
@@ -100,15 +99,7 @@ class ResultsLoader:
         if not (fork_enabled() if fork is None else fork and hasattr(os, "fork")):
             self._value = load()  # errors surface right here, as without a child
             return
-        r, w = os.pipe()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)  # Python >= 3.12: fork with threads
-            pid = os.fork()
-        if pid == 0:
-            os.close(r)
-            _child(w, load)
-        os.close(w)
-        self._pid, self._r = pid, r
+        self._pid, self._r = spawn(lambda w: _child(w, load))
 
     def result(self) -> Predictions:
         if self._pid is None:

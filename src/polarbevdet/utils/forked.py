@@ -10,6 +10,8 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import warnings
+from typing import Callable
 
 
 def fork_allowed(env_var: str) -> bool:
@@ -18,6 +20,20 @@ def fork_allowed(env_var: str) -> bool:
     if not hasattr(os, "fork") or os.environ.get(env_var, "1").strip() == "0":
         return False
     return "torch" not in sys.modules
+
+
+def spawn(child: Callable[[int], None]) -> tuple[int, int]:
+    """Fork; the child runs `child(write_fd)` (which must end with `os._exit`). Returns (pid, read_fd)."""
+    r, w = os.pipe()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # Python >= 3.12: fork with threads
+        pid = os.fork()
+    if pid == 0:  # pragma: no cover - runs in the child
+        os.close(r)
+        child(w)
+        os._exit(1)  # not reached: `child` exits itself
+    os.close(w)
+    return pid, r
 
 
 def read_exact(f, n: int, what: str) -> bytearray:
