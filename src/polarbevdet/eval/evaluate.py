@@ -9,18 +9,16 @@ callers that already hold filtered `BoxArrays`. Nothing here imports torch.
 
 from __future__ import annotations
 
-import contextlib
-import gc
 import os
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Any, Iterator, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
 from polarbevdet.data.classes import CLASS_INDEX
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.tables import NuScenesTables, gc_paused
 from polarbevdet.eval.accumulate import MetricCurves, accumulate_all
 from polarbevdet.eval.boxes import BoxArrays
 from polarbevdet.eval.config import DetectionConfig
@@ -50,19 +48,6 @@ def evaluate_boxes(gt: BoxArrays, pred: BoxArrays, cfg: DetectionConfig) -> tupl
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # nanmean of an all-NaN metric (custom configs)
         return summarize(cfg, cv), cv
-
-
-@contextlib.contextmanager
-def gc_paused() -> Iterator[None]:
-    """Pause the cyclic garbage collector: parsing a val submission creates ~50 M small objects (no cycles),
-    and the collector's repeated passes over them would otherwise cost more than the parse itself."""
-    was = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if was:
-            gc.enable()
 
 
 def evaluate_results(
