@@ -137,6 +137,24 @@ def evaluate(run_or_ckpt: Path, world, out: Path, *, split: str = "all", revolve
             "inference_samples_per_s": r.prediction.samples_per_s}
 
 
+def zero_velocity_vel_err(out: Path, world) -> float:
+    """mAVE of the detections in `out`/results_nusc.json with every velocity set to (0, 0): what a model that has
+    not learned velocity scores (a temporal model must beat it to show that history informs velocity)."""
+    from polarbevdet.eval.evaluate import evaluate_results
+
+    root, _, split_file = world
+    results = json.loads((out / "results_nusc.json").read_text())
+    for boxes in results["results"].values():
+        for box in boxes:
+            box["velocity"] = [0.0, 0.0]
+    zero = out / "zero_velocity"
+    zero.mkdir(exist_ok=True)
+    (zero / "results_nusc.json").write_text(json.dumps(results))
+    s = evaluate_results(zero / "results_nusc.json", dataroot=root, version="v1.0-synth", split="all",
+                         split_file=split_file).summary
+    return float(s["tp_errors"]["vel_err"])
+
+
 def curve(run: Path, world, out: Path) -> list[dict]:
     from polarbevdet.engine.checkpoint import list_checkpoints
 
@@ -239,6 +257,7 @@ def main() -> None:
         metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
         curves[name] = curve(run, held_world, work / "eval" / name)
         final = evaluate(run, held_world, work / "eval" / name / "final")
+        final["zero_velocity_vel_err"] = zero_velocity_vel_err(work / "eval" / name / "final", held_world)
         row = {"variant": name, "preset": preset, "overrides": overrides, **final,
                "train_minutes": summary["elapsed_s"] / 60, "steps": summary["step"],
                "train_samples_per_s": summary["samples_per_s"], "data_wait": summary["data_wait"],
@@ -282,7 +301,7 @@ def write_report(rows: list[dict], curves: dict, report: Path) -> None:
     df.to_csv(report / "learn_synthetic.csv", index=False)
     table = Table(title="learn_synthetic: held-out world (seed 22), every sample")
     cols = [c for c in ("variant", "steps", "train_minutes", "NDS", "mAP", "AP_car", "trans_err", "scale_err",
-                        "orient_err", "vel_err", "attr_err", "train_samples_per_s", "inference_samples_per_s",
+                        "orient_err", "vel_err", "zero_velocity_vel_err", "attr_err", "train_samples_per_s", "inference_samples_per_s",
                         "data_wait", "peak_rss_mib", "compute_only_samples_per_s", "plain_loop_samples_per_s",
                         "speedup_vs_plain_loop", "NDS_drop", "mAP_drop", "train_scenes_mAP") if c in df]
     for c in cols:

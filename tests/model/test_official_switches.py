@@ -154,7 +154,6 @@ def test_nan_velocity_zero_trains_unknown_velocity_as_zero(real_a):
     assert float(head.loss(preds, [zero.gt_boxes], [labels])["loss_vel"]) > 0.5
 
 
-
 @pytest.mark.parametrize("base", ["tiny-temporal-polar",
                                   pytest.param("tiny-temporal-cartesian", marks=pytest.mark.slow)])
 def test_all_official_switches_together_train_two_steps(base, real_a):

@@ -35,7 +35,6 @@ from polarbevdet.utils.outdir import OutputFolder
 from polarbevdet.utils.progress import ProgressSteps, progress
 
 
-
 def count_boxes(samples: Sequence[SampleRecord] | InfoColumns) -> dict[str, int]:
     """GT boxes per detection class with >= 1 lidar + radar point (of records or of their info columns)."""
     if isinstance(samples, InfoColumns):
@@ -59,8 +58,6 @@ def load_tables_with_progress(tables: NuScenesTables, skip: Sequence[str] = ()) 
             tables.index(n)
             bar.advance(mib[n])
     return tables
-
-
 
 
 def prepare_data(
