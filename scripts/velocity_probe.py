@@ -132,8 +132,8 @@ def main() -> None:
             opt.step()
             step += 1
             if step % 250 == 0:
-                print(f"step {step}: loss_vel {float(losses['loss_vel']):.3f}  loss_heatmap "
-                      f"{float(losses['loss_heatmap']):.3f}  ({time.perf_counter() - t0:.0f} s)", flush=True)
+                print(f"step {step}: loss_vel {losses['loss_vel'].detach().item():.3f}  loss_heatmap "
+                      f"{losses['loss_heatmap'].detach().item():.3f}  ({time.perf_counter() - t0:.0f} s)", flush=True)
             if step >= args.steps:
                 break
     probe.model.eval()
