@@ -301,8 +301,8 @@ def write_report(rows: list[dict], curves: dict, report: Path) -> None:
     df.to_csv(report / "learn_synthetic.csv", index=False)
     table = Table(title="learn_synthetic: held-out world (seed 22), every sample")
     cols = [c for c in ("variant", "steps", "train_minutes", "NDS", "mAP", "AP_car", "trans_err", "scale_err",
-                        "orient_err", "vel_err", "zero_velocity_vel_err", "attr_err", "train_samples_per_s", "inference_samples_per_s",
-                        "data_wait", "peak_rss_mib", "compute_only_samples_per_s", "plain_loop_samples_per_s",
+                        "orient_err", "vel_err", "zero_velocity_vel_err", "attr_err", "train_samples_per_s",
+                        "inference_samples_per_s", "data_wait", "peak_rss_mib", "compute_only_samples_per_s", "plain_loop_samples_per_s",
                         "speedup_vs_plain_loop", "NDS_drop", "mAP_drop", "train_scenes_mAP") if c in df]
     for c in cols:
         table.add_column(c, justify="right")

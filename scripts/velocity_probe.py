@@ -34,6 +34,7 @@ from polarbevdet.data.dataset import gt_boxes_ego
 from polarbevdet.data.samples import load_samples
 from polarbevdet.model.config import get_preset
 from polarbevdet.model.detector import build_model
+from polarbevdet.utils.atomic import write_json_atomic
 
 VERSION = "v1.0-synth"
 BATCH = 4
@@ -95,10 +96,12 @@ class Probe:
         starts = torch.tensor([s for _, s in items])  # B
         bev, memory = self.model.bev_stages(self.clean_map(boxes, labels), global_T_bev=g, timestamps=stamps,
                                             sequence_start=starts, memory=memory, use_history=self.history)
-        losses = self.head.loss(self.head(bev), boxes, labels)
-        t = self.head.build_targets(boxes, labels)
-        zero = self.head.reg_weight * t.regression[:, 8:10].abs().sum() / (t.batch.numel() + 1e-4)
-        return losses, zero, memory.detached()
+        return self.head.loss(self.head(bev), boxes, labels), memory.detached()
+
+    def zero_velocity_loss(self, items) -> torch.Tensor:
+        """loss_vel of a prediction of zero velocity everywhere (same weights and normaliser as the head's)."""
+        t = self.head.build_targets([f[0] for f, _ in items], [f[1] for f, _ in items])
+        return self.head.reg_weight * t.regression[:, 8:10].abs().sum() / (t.batch.numel() + 1e-4)
 
 
 def main() -> None:
@@ -113,6 +116,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
+    for world in ("train_world", "heldout_world"):
+        if not (args.work / world / VERSION).is_dir():
+            ap.error(f"--work {args.work}: no {world}/{VERSION}/ (run scripts/learn_synthetic.py --work with it first)")
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     probe = Probe(args.preset, history=not args.no_history, radius_channel=args.radius_channel)
@@ -125,7 +131,7 @@ def main() -> None:
     probe.model.train()
     while step < args.steps:
         for items in slot_stream(train, rng):
-            losses, _, memory = probe.losses(items, memory)
+            losses, memory = probe.losses(items, memory)
             objective = sum(v * (args.velocity_weight if k == "loss_vel" else 1.0) for k, v in losses.items())
             opt.zero_grad(set_to_none=True)
             objective.backward()
@@ -141,8 +147,8 @@ def main() -> None:
     n, memory = 0, None
     with torch.no_grad():
         for items in slot_stream(held, np.random.default_rng(1)):
-            losses, zero, memory = probe.losses(items, memory)
-            for k, v in {**losses, "zero_vel": zero}.items():
+            losses, memory = probe.losses(items, memory)
+            for k, v in {**losses, "zero_vel": probe.zero_velocity_loss(items)}.items():
                 sums[k] = sums.get(k, 0.0) + float(v)
             n += 1
     held_out = {k: v / n for k, v in sums.items()}
@@ -151,7 +157,7 @@ def main() -> None:
               "vel_over_zero": held_out["loss_vel"] / held_out["zero_vel"]}
     print(json.dumps(report, indent=1))
     if args.out:
-        args.out.write_text(json.dumps(report, indent=1))
+        write_json_atomic(args.out, report, indent=1)
 
 
 if __name__ == "__main__":
