@@ -9,7 +9,8 @@
    `polarbev train` for the same wall-clock budget on this machine (a subprocess: its own threads/workers
    policy), with checkpoints every few minutes.
 3. Every checkpoint's EMA weights are scored on every held-out sample (`eval --checkpoint`): the curve of
-   held-out mAP against training minutes (PNG); the last one gives the table row (NDS, mAP, TP errors, AP
+   held-out mAP, and of mAVE over the zero-velocity mAVE of the same detections, against training minutes
+   (PNG); the last one gives the table row (NDS, mAP, TP errors, AP
    per class) beside train samples/s, inference samples/s, data-wait fraction and peak memory. With
    --train-check it is also scored on 4 of its own training scenes (under- vs over-fitting).
 4. --throughput: the engine's samples/s beside (a) a pure compute step on one fixed batch and (b) a plain
@@ -164,7 +165,8 @@ def curve(run: Path, world, out: Path) -> list[dict]:
         elapsed = next((m["elapsed_s"] for m in metrics if m["step"] >= step), metrics[-1]["elapsed_s"])
         row = evaluate(path, world, out / f"step_{step}")
         points.append({"step": step, "minutes": elapsed / 60, "mAP": row["mAP"], "NDS": row["NDS"],
-                       "car": row["AP"]["car"]})
+                       "car": row["AP"]["car"], "mAVE": row["vel_err"],
+                       "zero_velocity_mAVE": zero_velocity_vel_err(out / f"step_{step}", world)})
     return points
 
 
@@ -310,13 +312,20 @@ def write_report(rows: list[dict], curves: dict, report: Path) -> None:
         table.add_row(*[f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]) for c in cols])
     Console(width=250).print(table)
     print(df[[c for c in df.columns if c.startswith("AP_")] + ["variant"]].to_string(index=False))
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    # held-out mAP, and mAVE over the mAVE of the same detections with zero velocity (< 1: velocity learned)
+    fig, (ax, av) = plt.subplots(1, 2, figsize=(12, 4.5))
     for name, pts in curves.items():
-        ax.plot([p["minutes"] for p in pts], [p["mAP"] for p in pts], marker="o", label=name)
-    ax.set_xlabel("training minutes (2 CPU cores)")
+        minutes = [p["minutes"] for p in pts]
+        ax.plot(minutes, [p["mAP"] for p in pts], marker="o", label=name)
+        if all("zero_velocity_mAVE" in p for p in pts):  # curves of earlier versions lack it
+            av.plot(minutes, [p["mAVE"] / p["zero_velocity_mAVE"] for p in pts], marker="o", label=name)
     ax.set_ylabel("held-out mAP")
-    ax.grid(True, alpha=0.3)
-    ax.legend()
+    av.set_ylabel("held-out mAVE / zero-velocity mAVE")
+    av.axhline(1.0, color="grey", lw=0.8)
+    for a in (ax, av):
+        a.set_xlabel("training minutes (2 CPU cores)")
+        a.grid(True, alpha=0.3)
+        a.legend()
     fig.tight_layout()
     fig.savefig(report / "heldout_map_curve.png", dpi=110)
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from polarbevdet.data.augment import image_aug_matrix, sample_image_aug, transform_boxes, warp_image
-from polarbevdet.data.dataset import DetectionDataset, collate, depth_target_range, gt_boxes_ego
+from polarbevdet.data.augment import BDAParams, image_aug_matrix, sample_image_aug, transform_boxes, warp_image
+from polarbevdet.data.dataset import DetectionDataset, bev_frame, collate, depth_target_range, gt_boxes_ego
 from polarbevdet.data.depth_target import depth_map, lidar_to_camera
 from polarbevdet.data.samples import load_samples
 from polarbevdet.data.sensor_io import read_image_rgb, read_lidar_points
@@ -104,6 +104,24 @@ def test_train_items_are_consistent_and_reproducible(real_a, records):
         assert dist.min(1).max() < 1e-3 and len(set(match.tolist())) == len(back)
         np.testing.assert_allclose(back[:, 3:6], boxes[match, 3:6], atol=1e-4)
         np.testing.assert_allclose(np.cos(back[:, 6] - boxes[match, 6]), 1.0, atol=1e-6)
+
+
+def test_bev_frame_kept_names_each_box(records):
+    """`bev_frame.kept` points every BEV box at its own GT record (instance tokens, attributes travel by it), under
+    a flipping, scaling BDA; with the point filter off more boxes are kept, never different ones."""
+    rec = records[0]
+    cfg = get_preset("tiny-polar")
+    bda = BDAParams(rot_deg=-20.0, scale=1.05, flip_dx=True)
+    f = bev_frame(rec, cfg, bda)
+    boxes, labels, npts = gt_boxes_ego(rec)
+    assert (npts[f.kept] > 0).all() and 0 < len(f.kept) < len(boxes)
+    np.testing.assert_allclose(f.boxes, transform_boxes(boxes[f.kept], f.bev_T_ego), atol=1e-9)
+    np.testing.assert_array_equal(f.labels, labels[f.kept])
+    np.testing.assert_allclose(f.global_T_bev @ f.bev_T_ego, rec.global_T_ego, atol=1e-9)
+    cfg.data.filter_empty_gt = False
+    g = bev_frame(rec, cfg, bda)
+    assert set(f.kept.tolist()) < set(g.kept.tolist())
+    assert (npts[np.setdiff1d(g.kept, f.kept)] == 0).all()
 
 
 def test_depth_target_range_follows_rounding():

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from polarbevdet.data.augment import (
+    BDAParams,
     bev_T_ego_matrix,
     camera_center,
     image_aug_matrix,
@@ -94,6 +95,40 @@ def gt_boxes_ego(rec: SampleRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return boxes.reshape(-1, 9), gt.labels.astype(np.int64), gt.num_points
 
 
+@dataclass(frozen=True)
+class BEVFrame:
+    """A sample's BEV frame under one BEV augmentation, and its training GT in that frame (steps 1, 2 and 4 of the
+    module docstring; no file is read)."""
+
+    bev_T_ego: np.ndarray  # 4, 4
+    bev_T_cam: np.ndarray  # N, 4, 4
+    ego_T_bev: np.ndarray  # 4, 4 (a general inverse: BDA scales and mirrors)
+    global_T_bev: np.ndarray  # 4, 4 float64 = global_T_ego @ ego_T_bev
+    boxes: np.ndarray  # M, 9 float64 in the BEV frame (x, y, z, l, w, h, yaw, vx, vy)
+    labels: np.ndarray  # M int64
+    kept: np.ndarray  # M int64 positions of the boxes in `rec.gt` (instance tokens, attributes, ...)
+
+
+def bev_frame(rec: SampleRecord, cfg, bda: BDAParams) -> BEVFrame:
+    """`rec` in the BEV frame of `cfg` (a `ModelConfig`) under augmentation `bda`: what `DetectionDataset` gives
+    the model, and the one place its BEV frame and GT filters are defined (the temporal tests and
+    scripts/velocity_probe.py use it too)."""
+    keyego_T_cams = np.stack([c.keyego_T_cam(rec.global_T_ego) for c in rec.cameras])  # N, 4, 4
+    origin = camera_center(keyego_T_cams) if cfg.data.align_camera_center else np.zeros(3)
+    bev_T_ego = bev_T_ego_matrix(bda, origin)  # 4, 4
+    boxes, labels, num_points = gt_boxes_ego(rec)
+    if cfg.data.nan_velocity == "zero":  # the authors (mmdet3d infos): NaN vx -> velocity (0, 0)
+        boxes[np.isnan(boxes[:, 7]), 7:9] = 0.0
+    kept = np.flatnonzero(num_points > 0) if cfg.data.filter_empty_gt else np.arange(len(boxes))
+    boxes = transform_boxes(boxes[kept], bev_T_ego)
+    x0, y0, x1, y1 = cfg.data.gt_xy_range
+    inside = (boxes[:, 0] >= x0) & (boxes[:, 0] <= x1) & (boxes[:, 1] >= y0) & (boxes[:, 1] <= y1)
+    ego_T_bev = np.linalg.inv(bev_T_ego)
+    return BEVFrame(bev_T_ego=bev_T_ego, bev_T_cam=bev_T_ego @ keyego_T_cams, ego_T_bev=ego_T_bev,
+                    global_T_bev=np.asarray(rec.global_T_ego, dtype=np.float64) @ ego_T_bev, boxes=boxes[inside],
+                    labels=labels[kept][inside], kept=kept[inside].astype(np.int64))
+
+
 class DetectionDataset(torch.utils.data.Dataset):
     def __init__(
         self,
@@ -142,11 +177,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         rec = self.samples[index]
         rng = self._rng(index, key.epoch)
         out_size = tuple(cfg.data.image_size)
-        keyego_T_cams = np.stack([c.keyego_T_cam(rec.global_T_ego) for c in rec.cameras])  # N, 4, 4
-        origin = camera_center(keyego_T_cams) if cfg.data.align_camera_center else np.zeros(3)
-        bda = sample_bda(rng, cfg=cfg.augment, train=self.train)
-        bev_T_ego = bev_T_ego_matrix(bda, origin)  # 4, 4
-        bev_T_cam = bev_T_ego @ keyego_T_cams  # N, 4, 4
+        frame = bev_frame(rec, cfg, sample_bda(rng, cfg=cfg.augment, train=self.train))
 
         mean = np.asarray(cfg.data.mean, dtype=np.float32)
         std = np.asarray(cfg.data.std, dtype=np.float32)
@@ -176,30 +207,18 @@ class DetectionDataset(torch.utils.data.Dataset):
         if self.with_depth:
             depth = torch.from_numpy(np.stack(self._depth_maps(rec, posts, augs)))  # N, Hf, Wf
 
-        boxes, labels, num_points = gt_boxes_ego(rec)
-        if cfg.data.nan_velocity == "zero":  # the authors (mmdet3d infos): NaN vx -> velocity (0, 0)
-            boxes[np.isnan(boxes[:, 7]), 7:9] = 0.0
-        if cfg.data.filter_empty_gt:
-            keep = num_points > 0
-            boxes, labels = boxes[keep], labels[keep]
-        boxes = transform_boxes(boxes, bev_T_ego)
-        x0, y0, x1, y1 = cfg.data.gt_xy_range
-        keep = (boxes[:, 0] >= x0) & (boxes[:, 0] <= x1) & (boxes[:, 1] >= y0) & (boxes[:, 1] <= y1)
-        boxes, labels = boxes[keep], labels[keep]
-
-        ego_T_bev = np.linalg.inv(bev_T_ego)
         global_T_ego = np.array(rec.global_T_ego, dtype=np.float64)  # copy: read-only views
         return DetectionItem(
             images=torch.stack(images),
             pix_T_cam=torch.from_numpy(pix_T_cam),
             post_T_img=torch.from_numpy(post_T_img),
-            bev_T_cam=torch.from_numpy(bev_T_cam),
-            gt_boxes=torch.from_numpy(boxes.astype(np.float32)),
-            gt_labels=torch.from_numpy(labels),
+            bev_T_cam=torch.from_numpy(frame.bev_T_cam),
+            gt_boxes=torch.from_numpy(frame.boxes.astype(np.float32)),
+            gt_labels=torch.from_numpy(frame.labels),
             depth_target=depth,
-            ego_T_bev=torch.from_numpy(ego_T_bev),
+            ego_T_bev=torch.from_numpy(frame.ego_T_bev),
             global_T_ego=torch.from_numpy(global_T_ego),
-            global_T_bev=torch.from_numpy(global_T_ego @ ego_T_bev),
+            global_T_bev=torch.from_numpy(frame.global_T_bev),
             timestamp=int(rec.timestamp),
             sequence_start=bool(key.sequence_start),
             sample_token=rec.token,

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from polarbevdet.data.augment import bev_T_ego_matrix, camera_center, sample_bda, transform_boxes
-from polarbevdet.data.dataset import gt_boxes_ego
+from polarbevdet.data.augment import sample_bda
+from polarbevdet.data.dataset import bev_frame
 from polarbevdet.data.samples import load_samples
 from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
 from polarbevdet.geometry.grids_torch import cell_centres
-from polarbevdet.model.config import AugmentConfig
+from polarbevdet.model.config import ModelConfig
 from polarbevdet.model.temporal.align import align_bev, relative_motion, sample_coords, transform_xy
 from polarbevdet.synthetic import SyntheticConfig, make_synthetic
 
@@ -38,15 +38,17 @@ def turning_scene(tmp_path_factory):
     return scene
 
 
+_CFG = ModelConfig()
+_CFG.data.filter_empty_gt = False  # every GT box (with its instance token), not only those with points
+
+
 def _frame(rec, rng):
-    """As `DetectionDataset`: camera-centre origin, a BDA draw, boxes in BEV, global_T_bev."""
-    keyego_T_cams = np.stack([c.keyego_T_cam(rec.global_T_ego) for c in rec.cameras])
-    bev_T_ego = bev_T_ego_matrix(sample_bda(rng, cfg=AugmentConfig(), train=True), camera_center(keyego_T_cams))
-    boxes = transform_boxes(gt_boxes_ego(rec)[0], bev_T_ego)  # M, 9
-    g_T_bev = torch.from_numpy(rec.global_T_ego @ np.linalg.inv(bev_T_ego))  # 4, 4 float64
-    speed = np.linalg.norm(rec.gt.velocity_global, axis=1)  # NaN for single-annotation instances
-    static = {tok for tok, v in zip(rec.gt.instance_tokens, speed) if np.isfinite(v) and v < 1e-3}
-    return {"boxes": boxes, "g": g_T_bev, "tokens": list(rec.gt.instance_tokens), "static": static,
+    """`DetectionDataset`'s BEV frame and GT (`bev_frame`) under a BDA draw of the default augmentation."""
+    f = bev_frame(rec, _CFG, sample_bda(rng, cfg=_CFG.augment, train=True))
+    speed = np.linalg.norm(rec.gt.velocity_global[f.kept], axis=1)  # NaN for single-annotation instances
+    tokens = [rec.gt.instance_tokens[i] for i in f.kept.tolist()]
+    static = {tok for tok, v in zip(tokens, speed) if np.isfinite(v) and v < 1e-3}
+    return {"boxes": f.boxes, "g": torch.from_numpy(f.global_T_bev), "tokens": tokens, "static": static,
             "t": rec.timestamp}
 
 
