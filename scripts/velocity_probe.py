@@ -10,9 +10,9 @@ exactly at its box centre and nothing else is there. This map goes through the p
 the detector (`BEVDetector.bev_stages`: pre-processing, SAE, temporal fusion with the explicit memory and
 ego-motion alignment, BEV encoder) into the CenterHead and its loss, trained with AdamW (lr 2e-3, wd 1e-2,
 batch 4) on the learn_synthetic training world (--work/train_world, seed 11), its samples streamed as `polarbev
-train` streams them (`SequenceBatchSampler` with the tiny-cpu recipe's sequence split; memory reset at each
-sequence start) in the detector's BEV frame with its GT filters (`data.dataset.bev_frame`), and scored on the
-held-out world (seed 22), every scene in time order.
+train` streams them (`SequenceBatchSampler` with the tiny-cpu recipe's sequence split and interleaved stream
+groups, one memory per group, reset at each sequence start) in the detector's BEV frame with its GT filters
+(`data.dataset.bev_frame`), and scored on the held-out world (seed 22), every scene in time order.
 
 What it isolates: the data layer, poses, alignment and memory are the real ones; only perception is perfect.
 If the fusion + encoder + head can read velocity from the displacement of an object between aligned frames, the
@@ -36,7 +36,7 @@ from polarbevdet.data.augment import sample_bda
 from polarbevdet.data.dataset import SampleKey, bev_frame
 from polarbevdet.data.records import SampleRecord
 from polarbevdet.data.samples import load_samples
-from polarbevdet.data.sequence_sampler import SequenceBatchSampler
+from polarbevdet.data.sequence_sampler import InterleavedStreams, SequenceBatchSampler
 from polarbevdet.engine.config import get_recipe
 from polarbevdet.model.config import apply_overrides, get_preset
 from polarbevdet.model.detector import build_model
@@ -126,13 +126,17 @@ def main() -> None:
     params = [p for n, p in probe.model.named_parameters()
               if n.startswith(("bev_preprocess", "sae", "temporal", "bev_encoder", "head"))]
     opt = torch.optim.AdamW(params, lr=2e-3, weight_decay=1e-2)
-    # as `polarbev train` streams a temporal model's samples: the tiny-cpu recipe's sequence split, batch 4
-    sampler = SequenceBatchSampler(train, batch_size=BATCH, train=True, seed=args.seed, epochs=None,
-                                   seq_split_num=get_recipe("tiny-cpu").seq_split_num)
-    memory, t0 = None, time.perf_counter()
+    # as `polarbev train` streams a temporal model's samples: the tiny-cpu recipe's sequence split and interleaved
+    # stream groups (one memory per group), batch 4
+    recipe = get_recipe("tiny-cpu")
+    groups = recipe.stream_groups
+    sampler = InterleavedStreams(SequenceBatchSampler(train, batch_size=BATCH * groups, train=True, seed=args.seed,
+                                                      epochs=None, seq_split_num=recipe.seq_split_num), groups=groups)
+    memories, t0 = [None] * groups, time.perf_counter()
     probe.model.train()
     for step, keys in enumerate(sampler, start=1):
-        losses, memory = probe.losses(frames(train, keys, probe.cfg, args.seed), memory)
+        g = (step - 1) % groups
+        losses, memories[g] = probe.losses(frames(train, keys, probe.cfg, args.seed), memories[g])
         objective = sum(v * (args.velocity_weight if k == "loss_vel" else 1.0) for k, v in losses.items())
         opt.zero_grad(set_to_none=True)
         objective.backward()

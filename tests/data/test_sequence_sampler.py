@@ -13,7 +13,7 @@ import pytest
 from polarbevdet.data.dataset import SampleKey
 from polarbevdet.data.infos import load_infos, save_infos
 from polarbevdet.data.samples import load_samples
-from polarbevdet.data.sequence_sampler import SequenceBatchSampler, find_sequences
+from polarbevdet.data.sequence_sampler import InterleavedStreams, SequenceBatchSampler, find_sequences
 
 from conftest import DATA_SAMPLES  # noqa: E402
 
@@ -138,6 +138,51 @@ def test_resume_mid_epoch_yields_the_same_batches():
     assert [next(endless) for _ in range(len(full))] == full
     with pytest.raises(TypeError):
         len(SequenceBatchSampler(recs, batch_size=3, epochs=None))
+
+
+@pytest.mark.parametrize("groups,world_size", [(2, 1), (3, 1), (2, 2)])
+def test_interleaved_stream_groups(groups, world_size):
+    """Group j of each step k = j (mod groups) continues its own slots' streams: read every `groups`-th batch, each
+    group is a valid sequence plan (never crosses a sequence unannounced, every sample once per epoch over the
+    groups and ranks); consecutive batches hold different sequences; resuming inside a base batch (`skip`) yields
+    the tail of the full run."""
+    recs, b = _records(), 2
+    succ = _successor(recs)
+    bases = [SequenceBatchSampler(recs, batch_size=b * groups, seq_split_num=2, seed=4, rank=r,
+                                  world_size=world_size, epochs=2) for r in range(world_size)]
+    inter = [InterleavedStreams(base, groups=groups) for base in bases]
+    assert inter[0].batches_per_epoch == groups * bases[0].batches_per_epoch
+    visits = Counter()
+    for it in inter:
+        batches = list(it)
+        assert len(batches) == len(it) and all(len(x) == b for x in batches)
+        per_epoch = it.batches_per_epoch
+        for epoch in range(2):
+            plan = batches[epoch * per_epoch:(epoch + 1) * per_epoch]
+            for j, slot in product(range(groups), range(b)):
+                keys = [x[slot] for x in plan[j::groups]]
+                assert keys[0].sequence_start and all(k.epoch == epoch for k in keys)
+                for prev, key in zip(keys, keys[1:]):
+                    if not key.sequence_start:
+                        assert succ.get(prev.index) == key.index
+                if epoch == 0:
+                    visits.update(k.index for k in keys)
+        # neighbouring steps are different groups: no sample of step k continues in step k + 1
+        assert all(not ({k.index for k in x} & {k.index for k in y}) for x, y in zip(batches, batches[1:]))
+    assert set(visits) == set(range(len(recs))) and sum(visits.values()) - len(recs) < world_size * b * groups
+    # resume at micro-batch m = (base batch, skip)
+    full = list(inter[-1])
+    for m in (1, groups + 1, len(full) - 1):
+        big, skip = divmod(m, groups)
+        epoch, start = divmod(big, bases[-1].batches_per_epoch)
+        base = SequenceBatchSampler(recs, batch_size=b * groups, seq_split_num=2, seed=4, rank=world_size - 1,
+                                    world_size=world_size, epochs=2, start_epoch=epoch, start_batch=start)
+        tail = InterleavedStreams(base, groups=groups, skip=skip)
+        assert len(tail) == len(full) - m and list(tail) == full[m:]
+    with pytest.raises(ValueError):
+        InterleavedStreams(bases[0], groups=b * groups + 1)
+    with pytest.raises(ValueError):
+        InterleavedStreams(bases[0], groups=groups, skip=groups)
 
 
 @pytest.mark.parametrize("batch_size,world_size", [(1, 1), (3, 1), (1, 2), (2, 2), (4, 3)])

@@ -37,10 +37,12 @@ def test_overrides_route_and_round_trip():
 
 
 @pytest.mark.parametrize("item, word", [("optim.nope=1", "nope"), ("epochs=0", "epochs"), ("batch_size=x", "batch_size"),
-                                        ("ema.momentum=2", "momentum"), ("amp=fp8", "amp")])
+                                        ("ema.momentum=2", "momentum"), ("amp=fp8", "amp"),
+                                        ("stream_groups=0", "stream_groups"),
+                                        ("stream_groups=2;accumulate=2", "accumulate=1")])
 def test_bad_train_overrides_are_one_line_errors(item, word):
     with pytest.raises(UserError) as exc:
-        apply_train_overrides(get_recipe("paper-24e"), [item])
+        apply_train_overrides(get_recipe("paper-24e"), item.split(";"))
     assert word in str(exc.value) and "\n" not in str(exc.value)
 
 

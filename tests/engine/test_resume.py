@@ -33,18 +33,22 @@ def _final(run_dir):
     return torch.load(run_dir / "checkpoints" / f"step_{STEPS:07d}.pt", weights_only=True)
 
 
-@pytest.mark.parametrize("preset", ["tiny-polar", "tiny-temporal-polar"])
+@pytest.mark.parametrize("preset, groups", [("tiny-polar", 1), ("tiny-temporal-polar", 1),
+                                           ("tiny-temporal-polar", 2)])
 def test_sigkill_at_a_random_step_then_resume_is_bitwise_identical(data_samples_infos, tmp_path, restore_threads,
-                                                                    preset):
+                                                                    preset, groups):
     """tiny-temporal-polar also crosses from the single-frame phase (epoch 0) into history, and its memory is
-    part of the checkpoint."""
+    part of the checkpoint; with 2 interleaved stream groups both memories are, and a kill may land between the
+    two halves of a sampler batch."""
     from polarbevdet_cli.main import main
 
     env = dict(os.environ, POLARBEV_PROGRESS="0")
     a, b = tmp_path / "uninterrupted", tmp_path / "killed"
-    assert main(_args(data_samples_infos, a, preset=preset)) == 0
+    extra = ["--set", f"train.stream_groups={groups}"]
+    assert main(_args(data_samples_infos, a, *extra, preset=preset)) == 0
 
-    proc = subprocess.Popen([sys.executable, "-m", "polarbevdet_cli.main", *_args(data_samples_infos, b, preset=preset)],
+    proc = subprocess.Popen([sys.executable, "-m", "polarbevdet_cli.main",
+                             *_args(data_samples_infos, b, *extra, preset=preset)],
                             env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 120
     while not list((b / "checkpoints").glob("step_*.pt")) and time.time() < deadline and proc.poll() is None:
@@ -56,11 +60,15 @@ def test_sigkill_at_a_random_step_then_resume_is_bitwise_identical(data_samples_
     done = sorted(p.name for p in (b / "checkpoints").glob("step_*.pt"))
     assert done and f"step_{STEPS:07d}.pt" not in done, done  # killed mid-run, not after the end
 
-    assert main(_args(data_samples_infos, b, "--resume", preset=preset)) == 0
+    assert main(_args(data_samples_infos, b, "--resume", *extra, preset=preset)) == 0
     ref, got = _final(a), _final(b)
     if preset != "tiny-polar":
-        assert ref["memory"] is not None and all(torch.equal(ref["memory"][0][k], got["memory"][0][k])
-                                                 for k in ref["memory"][0])
+        mine = ref["memory"][0] if groups > 1 else [ref["memory"][0]]  # rank 0: one state per group
+        theirs = got["memory"][0] if groups > 1 else [got["memory"][0]]
+        assert len(mine) == len(theirs) == groups and all(m is not None for m in mine)
+        assert all(torch.equal(m[k], t[k]) for m, t in zip(mine, theirs) for k in m)
+        if groups > 1:  # the groups stream different samples
+            assert not torch.equal(mine[0]["timestamps"], mine[1]["timestamps"])
     for key in ("model", "ema"):
         assert ref[key].keys() == got[key].keys()
         for name in ref[key]:

@@ -489,8 +489,10 @@ def test_engine_resume_with_the_stereo_memory_is_bitwise(data_samples_infos, tmp
     assert main(args(a, 6)) == 0
     assert main(args(b, 4)) == 0 and main(args(b, 6, "--resume")) == 0
     ref, got = (torch.load(r / "checkpoints" / "step_0000006.pt", weights_only=True) for r in (a, b))
-    assert ref["memory"] is not None and "stereo.features" in ref["memory"][0]
+    mine, theirs = ref["memory"][0], got["memory"][0]  # rank 0: one memory per stream group (tiny-cpu: 4)
+    assert len(mine) == len(theirs) == 4 and all(m is not None and "stereo.features" in m for m in mine)
     for k, v in ref["model"].items():
         assert torch.equal(v, got["model"][k]), k
-    for k, v in ref["memory"][0].items():
-        assert torch.equal(v, got["memory"][0][k]), k
+    for m, t in zip(mine, theirs):
+        for k, v in m.items():
+            assert torch.equal(v, t[k]), k

@@ -205,3 +205,37 @@ class SequenceBatchSampler:
             raise TypeError("an endless SequenceBatchSampler (epochs=None) has no length")
         left = (self.epochs - self.start_epoch) * self.batches_per_epoch - self.start_batch
         return max(0, left)
+
+
+class InterleavedStreams:
+    """Training batches of `groups` interleaved stream groups (`TrainConfig.stream_groups`).
+
+    A `SequenceBatchSampler` of batch_size · groups slots (`base`) whose every batch is handed out as `groups`
+    consecutive batches of `batch_size`: group j is slots j·batch_size .. (j + 1)·batch_size − 1. Each group's slots
+    advance one frame every `groups` steps, so consecutive steps hold different sequences (at a small batch, the
+    streams of one group alone make every step of a window see the same few scenes) while each slot's history
+    stays valid: the training loop keeps one temporal memory per group, and step k is group k mod `groups`.
+    `skip` drops the first batches (resuming inside a `base` batch). Every sample is still visited once per epoch
+    (plus `base`'s padding)."""
+
+    def __init__(self, base: SequenceBatchSampler, *, groups: int, skip: int = 0) -> None:
+        if groups < 1 or base.batch_size % groups:
+            raise ValueError(f"groups={groups}: expected a divisor of the base batch size {base.batch_size}")
+        if not 0 <= skip < groups:
+            raise ValueError(f"skip={skip}: expected 0 <= skip < groups={groups}")
+        self.base, self.groups, self.skip = base, int(groups), int(skip)
+        self.batch_size = base.batch_size // self.groups
+
+    @property
+    def batches_per_epoch(self) -> int:
+        return self.base.batches_per_epoch * self.groups
+
+    def __iter__(self) -> Iterator[list[SampleKey]]:
+        skip, b = self.skip, self.batch_size
+        for big in self.base:
+            for j in range(skip, self.groups):
+                yield big[j * b:(j + 1) * b]
+            skip = 0
+
+    def __len__(self) -> int:
+        return len(self.base) * self.groups - self.skip

@@ -12,7 +12,10 @@ Recipes (facts §2 "Optimization", the authors' `r50_704x256_24e.py` / `_60e.py`
   8 samples per GPU, mixed precision on CUDA.
 - `paper-60e`: the same for 60 epochs with weight decay 1e-2.
 - `tiny-cpu`: what makes the tiny presets learn fast on 2 CPU cores (scripts/learn_synthetic.py): a much
-  higher lr with warm-up and a linear tail, batch 4; everything else as the authors.
+  higher lr with warm-up and a linear tail, batch 4, and for temporal models 4 interleaved stream groups
+  (`stream_groups`: at batch 4 one group shows every step of a ten-step window the same 4 scenes, and the
+  temporal model learned detection and velocity far more slowly, docs/temporal.md §5); everything else as the
+  authors.
 """
 
 from __future__ import annotations
@@ -72,6 +75,9 @@ class TrainConfig:
     # (polarbevdet.data.decoded_cache; identical values); 0 = off
     data_cache_mib: int = 0
     seq_split_num: int = 2  # temporal models: each scene streamed as this many sequences per epoch (authors: 2)
+    # temporal models: sequence streams interleaved per batch slot, each with its own memory, so that consecutive
+    # steps hold different sequences (data.sequence_sampler.InterleavedStreams); 1 = the authors' (64 slots)
+    stream_groups: int = 1
     sync_bn: bool = False  # SyncBatchNorm across processes (CUDA only)
     optim: OptimConfig = field(default_factory=OptimConfig)
     ema: EMAConfig = field(default_factory=EMAConfig)
@@ -89,7 +95,7 @@ def paper_60e() -> TrainConfig:
 
 
 def tiny_cpu() -> TrainConfig:
-    cfg = TrainConfig(recipe="tiny-cpu", epochs=6, batch_size=4, single_frame_epochs=1,
+    cfg = TrainConfig(recipe="tiny-cpu", epochs=6, batch_size=4, single_frame_epochs=1, stream_groups=4,
                       log_every=10, checkpoint_every=200, data_cache_mib=2048)
     cfg.optim = OptimConfig(lr=2e-3, weight_decay=1e-2, grad_clip=10.0, schedule="linear_tail",
                             warmup_steps=100, decay_fraction=0.2)
@@ -130,6 +136,10 @@ def validate_train_config(cfg: TrainConfig) -> TrainConfig:
     positive("keep_checkpoints", cfg.keep_checkpoints)
     positive("prefetch_factor", cfg.prefetch_factor)
     positive("seq_split_num", cfg.seq_split_num)
+    positive("stream_groups", cfg.stream_groups)
+    if cfg.stream_groups > 1 and cfg.accumulate > 1:
+        raise UserError(f"train.stream_groups={cfg.stream_groups} with train.accumulate={cfg.accumulate}: "
+                        "interleaved stream groups need accumulate=1 (one group per optimiser step)")
     positive("single_frame_epochs", cfg.single_frame_epochs, zero_ok=True)
     positive("single_frame_velocity_weight", cfg.single_frame_velocity_weight, zero_ok=True)
     if not 0 <= cfg.seed < 2**63:

@@ -171,13 +171,15 @@ def _run(req: TrainRequest, ctx: DistContext) -> TrainSummary:
                         f"{train_cfg.batch_size} x accumulate {train_cfg.accumulate} x {ctx.world_size} "
                         f"process(es) in {train_cfg.epochs} epoch(s)")
 
-    step, elapsed_before, memory = 0, 0.0, None
+    # one temporal memory per interleaved stream group (`train.stream_groups`); step k is group k mod groups
+    step, elapsed_before, memories = 0, 0.0, [None] * data.stream_groups
     ckpt: Checkpoint | None = None
     if req.resume:
         ckpt = newest_valid_checkpoint(run.checkpoints, map_location=ctx.device)
     if ckpt is not None:
-        step, elapsed_before, memory = _restore(ckpt, model=model, optimizer=optimizer, ema=ema, scaler=scaler,
-                                                preset=preset, model_cfg=model_cfg, ctx=ctx)
+        step, elapsed_before, memories = _restore(ckpt, model=model, optimizer=optimizer, ema=ema, scaler=scaler,
+                                                  preset=preset, model_cfg=model_cfg, ctx=ctx,
+                                                  groups=data.stream_groups)
         if ctx.is_main:
             run.truncate_metrics(after_step=step)
     if step >= total_steps:
@@ -217,9 +219,10 @@ def _run(req: TrainRequest, ctx: DistContext) -> TrainSummary:
             vel_w = model_cfg.head.velocity_weight * (train_cfg.single_frame_velocity_weight if single else 1.0)
             options = StepOptions(amp_dtype=amp_dtype, grad_clip=train_cfg.optim.grad_clip,
                                   use_history=not single, velocity_weight=vel_w)
+            group = step % len(memories)
             result = optimizer_step(model=train_model, optimizer=optimizer, scaler=scaler, ema=ema,
-                                    micro_batches=micro, step=step, ctx=ctx, options=options, memory=memory)
-            memory = result.memory
+                                    micro_batches=micro, step=step, ctx=ctx, options=options, memory=memories[group])
+            memories[group] = result.memory
             step += 1
             t2 = time.perf_counter()
             window.add(losses=result.losses, total=result.total, grad_norm=result.grad_norm,
@@ -241,7 +244,7 @@ def _run(req: TrainRequest, ctx: DistContext) -> TrainSummary:
                           session_samples * ctx.world_size / session_time)
             if step % train_cfg.checkpoint_every == 0 or final:
                 last_ckpt = _checkpoint(run, ctx, step=step, epoch=epoch, accumulate=train_cfg.accumulate,
-                                        model=model, optimizer=optimizer, ema=ema, scaler=scaler, memory=memory,
+                                        model=model, optimizer=optimizer, ema=ema, scaler=scaler, memories=memories,
                                         preset=preset, model_cfg=model_cfg, train_cfg=train_cfg, elapsed=elapsed,
                                         keep=train_cfg.keep_checkpoints)
             if time_up:
@@ -278,11 +281,12 @@ def _versions() -> dict[str, str]:
 
 
 def _checkpoint(run: RunDir, ctx: DistContext, *, step: int, epoch: int, accumulate: int, model, optimizer, ema,
-                scaler, memory, preset: str, model_cfg, train_cfg: TrainConfig, elapsed: float, keep: int) -> Path:
+                scaler, memories: list, preset: str, model_cfg, train_cfg: TrainConfig, elapsed: float,
+                keep: int) -> Path:
     from polarbevdet.model.config import config_to_json
 
     path = run.checkpoints / checkpoint_name(step)
-    memories = _gather_memories(memory, ctx)  # every rank's temporal memory (None for single-frame models)
+    gathered = _gather_memories(memories, ctx)  # every rank's temporal memories (None for single-frame models)
     if ctx.is_main:
         save_checkpoint(path, {
             "preset": preset, "model_config": config_to_json(model_cfg),
@@ -290,7 +294,7 @@ def _checkpoint(run: RunDir, ctx: DistContext, *, step: int, epoch: int, accumul
             "micro_batches": step * accumulate, "elapsed_s": elapsed, "world_size": ctx.world_size,
             "model": unwrap(model).state_dict(), "ema": ema.state_dict() if ema is not None else None,
             "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict() if scaler is not None else None,
-            "memory": memories,
+            "memory": gathered,
             "rng": capture_rng(),
         })
         prune_checkpoints(run.checkpoints, keep=keep)
@@ -299,7 +303,8 @@ def _checkpoint(run: RunDir, ctx: DistContext, *, step: int, epoch: int, accumul
     return path
 
 
-def _restore(ckpt: Checkpoint, *, model, optimizer, ema, scaler, preset: str, model_cfg, ctx: DistContext):
+def _restore(ckpt: Checkpoint, *, model, optimizer, ema, scaler, preset: str, model_cfg, ctx: DistContext,
+             groups: int) -> tuple[int, float, list]:
     p = ckpt.payload
     if p["preset"] != preset:
         raise UserError(f"{ckpt.path}: a checkpoint of preset '{p['preset']}', this run is '{preset}'")
@@ -319,17 +324,25 @@ def _restore(ckpt: Checkpoint, *, model, optimizer, ema, scaler, preset: str, mo
     if scaler is not None and p.get("scaler") is not None:
         scaler.load_state_dict(p["scaler"])
     restore_rng(p["rng"])
-    memory = None
+    memories: list = [None] * groups
     if p.get("memory") is not None:
         from polarbevdet.model.temporal.memory import TemporalMemory
 
-        memory = TemporalMemory.from_state_dict(p["memory"][ctx.rank]).to(ctx.device)
-    return int(p["step"]), float(p.get("elapsed_s", 0.0)), memory
+        mine = p["memory"][ctx.rank]
+        states = mine if isinstance(mine, list) else [mine]  # one memory per stream group; a dict: one group
+        if len(states) != groups:
+            raise UserError(f"{ckpt.path}: holds the memories of {len(states)} stream group(s); this run has "
+                            f"train.stream_groups={groups}")
+        memories = [None if s is None else TemporalMemory.from_state_dict(s).to(ctx.device) for s in states]
+    return int(p["step"]), float(p.get("elapsed_s", 0.0)), memories
 
 
-def _gather_memories(memory, ctx: DistContext) -> list | None:
-    """[state dict of rank 0's memory, rank 1's, ...] on rank 0 (temporal models), else None."""
-    state = None if memory is None else {k: v.detach().cpu() for k, v in memory.state_dict().items()}
+def _gather_memories(memories: list, ctx: DistContext) -> list | None:
+    """[rank 0's memories, rank 1's, ...] on rank 0 (temporal models), else None; a rank's entry is the state dict
+    of its one memory, or with several stream groups the list of their state dicts (None: not started yet)."""
+    cpu = lambda m: None if m is None else {k: v.detach().cpu() for k, v in m.state_dict().items()}  # noqa: E731
+    states = [cpu(m) for m in memories]
+    state = None if all(s is None for s in states) else (states[0] if len(states) == 1 else states)
     if not ctx.distributed:
         return None if state is None else [state]
     import torch.distributed as dist

@@ -24,24 +24,32 @@ class TrainData:
     ctx: DistContext
     temporal: bool
 
+    @property
+    def stream_groups(self) -> int:
+        """Temporal memories the loop keeps (one per interleaved stream group; 1 for single-frame models)."""
+        return self.train_cfg.stream_groups if self.temporal else 1
+
     def batch_sampler(self, *, start_micro: int = 0):
         """This rank's batches from micro-batch `start_micro` (its position in the whole run) on."""
-        start_epoch, start_batch = divmod(int(start_micro), self.batches_per_epoch)
-        return self._sampler(start_epoch=start_epoch, start_batch=start_batch)
+        start_epoch, in_epoch = divmod(int(start_micro), self.batches_per_epoch)
+        start_batch, skip = divmod(in_epoch, self.stream_groups)
+        return self._sampler(start_epoch=start_epoch, start_batch=start_batch, skip=skip)
 
     @property
     def batches_per_epoch(self) -> int:
         return self._sampler().batches_per_epoch
 
-    def _sampler(self, *, start_epoch: int = 0, start_batch: int = 0):
-        common = dict(batch_size=self.train_cfg.batch_size, seed=self.train_cfg.seed, epochs=self.train_cfg.epochs,
-                      start_epoch=start_epoch, start_batch=start_batch, rank=self.ctx.rank,
-                      world_size=self.ctx.world_size)
+    def _sampler(self, *, start_epoch: int = 0, start_batch: int = 0, skip: int = 0):
+        groups = self.stream_groups
+        common = dict(batch_size=self.train_cfg.batch_size * groups, seed=self.train_cfg.seed,
+                      epochs=self.train_cfg.epochs, start_epoch=start_epoch, start_batch=start_batch,
+                      rank=self.ctx.rank, world_size=self.ctx.world_size)
         if self.temporal:
-            from polarbevdet.data.sequence_sampler import SequenceBatchSampler
+            from polarbevdet.data.sequence_sampler import InterleavedStreams, SequenceBatchSampler
 
-            return SequenceBatchSampler(self.dataset.samples, train=True, seq_split_num=self.train_cfg.seq_split_num,
+            base = SequenceBatchSampler(self.dataset.samples, train=True, seq_split_num=self.train_cfg.seq_split_num,
                                         **common)
+            return base if groups == 1 else InterleavedStreams(base, groups=groups, skip=skip)
         return ShuffledBatchSampler(num_samples=len(self.dataset), **common)
 
     def loader(self, *, start_micro: int, workers: int, prefetch_factor: int, seed: int):
