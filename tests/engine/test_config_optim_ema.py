@@ -38,8 +38,7 @@ def test_overrides_route_and_round_trip():
 
 @pytest.mark.parametrize("item, word", [("optim.nope=1", "nope"), ("epochs=0", "epochs"), ("batch_size=x", "batch_size"),
                                         ("ema.momentum=2", "momentum"), ("amp=fp8", "amp"),
-                                        ("stream_groups=0", "stream_groups"),
-                                        ("stream_groups=2;accumulate=2", "accumulate=1")])
+                                        ("stream_groups=0", "stream_groups")])
 def test_bad_train_overrides_are_one_line_errors(item, word):
     with pytest.raises(UserError) as exc:
         apply_train_overrides(get_recipe("paper-24e"), item.split(";"))
@@ -81,3 +80,13 @@ def test_ema_follows_the_authors_momentum_and_averages_buffers():
     torch.testing.assert_close(ema.state_dict()["0.weight"], (1 - m) * before["0.weight"] + m * model[0].weight)
     torch.testing.assert_close(ema.state_dict()["1.running_mean"], (1 - m) * before["1.running_mean"] + m * model[1].running_mean)
     assert int(ema.state_dict()["1.num_batches_tracked"]) == 5
+
+
+def test_stream_groups_with_accumulation_is_refused_for_temporal_models_only():
+    from polarbevdet.engine.setup import TrainData
+
+    cfg = apply_train_overrides(get_recipe("tiny-cpu"), ["accumulate=2"])  # tiny-cpu: 4 stream groups
+    assert TrainData(dataset=None, train_cfg=cfg, ctx=None, temporal=False).stream_groups == 1
+    with pytest.raises(UserError, match="accumulate=1") as exc:
+        TrainData(dataset=None, train_cfg=cfg, ctx=None, temporal=True)
+    assert "\n" not in str(exc.value)

@@ -136,10 +136,7 @@ def validate_train_config(cfg: TrainConfig) -> TrainConfig:
     positive("keep_checkpoints", cfg.keep_checkpoints)
     positive("prefetch_factor", cfg.prefetch_factor)
     positive("seq_split_num", cfg.seq_split_num)
-    positive("stream_groups", cfg.stream_groups)
-    if cfg.stream_groups > 1 and cfg.accumulate > 1:
-        raise UserError(f"train.stream_groups={cfg.stream_groups} with train.accumulate={cfg.accumulate}: "
-                        "interleaved stream groups need accumulate=1 (one group per optimiser step)")
+    positive("stream_groups", cfg.stream_groups)  # with accumulate > 1 a temporal run refuses it (engine.setup)
     positive("single_frame_epochs", cfg.single_frame_epochs, zero_ok=True)
     positive("single_frame_velocity_weight", cfg.single_frame_velocity_weight, zero_ok=True)
     if not 0 <= cfg.seed < 2**63:

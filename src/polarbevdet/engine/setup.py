@@ -24,6 +24,12 @@ class TrainData:
     ctx: DistContext
     temporal: bool
 
+    def __post_init__(self) -> None:
+        cfg = self.train_cfg
+        if self.temporal and cfg.stream_groups > 1 and cfg.accumulate > 1:
+            raise UserError(f"train.stream_groups={cfg.stream_groups} with train.accumulate={cfg.accumulate}: a "
+                            "temporal model's interleaved stream groups need accumulate=1 (one group per step)")
+
     @property
     def stream_groups(self) -> int:
         """Temporal memories the loop keeps (one per interleaved stream group; 1 for single-frame models)."""
