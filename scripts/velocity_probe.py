@@ -36,8 +36,9 @@ from polarbevdet.data.augment import sample_bda
 from polarbevdet.data.dataset import SampleKey, bev_frame
 from polarbevdet.data.records import SampleRecord
 from polarbevdet.data.samples import load_samples
-from polarbevdet.data.sequence_sampler import InterleavedStreams, SequenceBatchSampler
+from polarbevdet.data.sequence_sampler import SequenceBatchSampler, training_batches
 from polarbevdet.engine.config import get_recipe
+from polarbevdet.errors import UserError
 from polarbevdet.model.config import apply_overrides, get_preset
 from polarbevdet.model.detector import build_model
 from polarbevdet.utils.atomic import write_json_atomic
@@ -120,8 +121,11 @@ def main() -> None:
             ap.error(f"--work {args.work}: no {world}/{VERSION}/ (run scripts/learn_synthetic.py --work with it first)")
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
-    probe = Probe(args.preset, overrides=args.overrides, history=not args.no_history,
-                  radius_channel=args.radius_channel)
+    try:
+        probe = Probe(args.preset, overrides=args.overrides, history=not args.no_history,
+                      radius_channel=args.radius_channel)
+    except UserError as exc:  # an unknown preset or a bad --set: one line, exit 2
+        ap.error(str(exc))
     train, held = load_world(args.work / "train_world"), load_world(args.work / "heldout_world")
     params = [p for n, p in probe.model.named_parameters()
               if n.startswith(("bev_preprocess", "sae", "temporal", "bev_encoder", "head"))]
@@ -130,8 +134,8 @@ def main() -> None:
     # stream groups (one memory per group), batch 4
     recipe = get_recipe("tiny-cpu")
     groups = recipe.stream_groups
-    sampler = InterleavedStreams(SequenceBatchSampler(train, batch_size=BATCH * groups, train=True, seed=args.seed,
-                                                      epochs=None, seq_split_num=recipe.seq_split_num), groups=groups)
+    sampler = training_batches(train, batch_size=BATCH, groups=groups, seed=args.seed, epochs=None,
+                               seq_split_num=recipe.seq_split_num)
     memories, t0 = [None] * groups, time.perf_counter()
     probe.model.train()
     for step, keys in enumerate(sampler, start=1):

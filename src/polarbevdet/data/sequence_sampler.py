@@ -239,3 +239,11 @@ class InterleavedStreams:
 
     def __len__(self) -> int:
         return len(self.base) * self.groups - self.skip
+
+
+def training_batches(samples, *, batch_size: int, groups: int = 1, skip: int = 0, **kwargs):
+    """The training batches of `batch_size` a temporal run streams: a `SequenceBatchSampler` (`kwargs`: seed,
+    seq_split_num, rank, world_size, epochs, start_epoch, start_batch, counted in its batches of
+    batch_size · groups) or, with `groups` > 1, its `InterleavedStreams`."""
+    base = SequenceBatchSampler(samples, batch_size=batch_size * groups, train=True, **kwargs)
+    return base if groups == 1 else InterleavedStreams(base, groups=groups, skip=skip)

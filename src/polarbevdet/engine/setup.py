@@ -46,17 +46,15 @@ class TrainData:
         return self._sampler().batches_per_epoch
 
     def _sampler(self, *, start_epoch: int = 0, start_batch: int = 0, skip: int = 0):
-        groups = self.stream_groups
-        common = dict(batch_size=self.train_cfg.batch_size * groups, seed=self.train_cfg.seed,
-                      epochs=self.train_cfg.epochs, start_epoch=start_epoch, start_batch=start_batch,
-                      rank=self.ctx.rank, world_size=self.ctx.world_size)
+        common = dict(seed=self.train_cfg.seed, epochs=self.train_cfg.epochs, start_epoch=start_epoch,
+                      start_batch=start_batch, rank=self.ctx.rank, world_size=self.ctx.world_size)
         if self.temporal:
-            from polarbevdet.data.sequence_sampler import InterleavedStreams, SequenceBatchSampler
+            from polarbevdet.data.sequence_sampler import training_batches
 
-            base = SequenceBatchSampler(self.dataset.samples, train=True, seq_split_num=self.train_cfg.seq_split_num,
-                                        **common)
-            return base if groups == 1 else InterleavedStreams(base, groups=groups, skip=skip)
-        return ShuffledBatchSampler(num_samples=len(self.dataset), **common)
+            return training_batches(self.dataset.samples, batch_size=self.train_cfg.batch_size,
+                                    groups=self.stream_groups, skip=skip, seq_split_num=self.train_cfg.seq_split_num,
+                                    **common)
+        return ShuffledBatchSampler(num_samples=len(self.dataset), batch_size=self.train_cfg.batch_size, **common)
 
     def loader(self, *, start_micro: int, workers: int, prefetch_factor: int, seed: int):
         kwargs: dict[str, Any] = {}
