@@ -2,12 +2,13 @@
 
     python scripts/learn_synthetic.py --work /tmp/learn [--minutes 30] [--variants tiny-polar,tiny-cartesian]
         [--train-scenes 40] [--heldout-scenes 8] [--samples-per-scene 20] [--revolve] [--throughput]
+        [--steps N] [--threads N]
 
 1. `make-synthetic` writes a training world (seed 11) and a held-out world (seed 22), each prepared into an
    info file of all its scenes (cached in --work; a folder with the same synthetic.json is reused).
 2. Each variant (`NAME` = a model preset, or `NAME=preset:key=value;key=value` for overrides) trains with
    `polarbev train` for the same wall-clock budget on this machine (a subprocess: its own threads/workers
-   policy), with checkpoints every few minutes.
+   policy), with checkpoints every few minutes; or, with --steps, for the same number of optimiser steps.
 3. Every checkpoint's EMA weights are scored on every held-out sample (`eval --checkpoint`): the curve of
    held-out mAP, and of mAVE over the zero-velocity mAVE of the same detections, against training minutes
    (PNG); the last one gives the table row (NDS, mAP, TP errors, AP
@@ -87,7 +88,7 @@ def parse_variant(text: str) -> tuple[str, str, list[str]]:
 
 
 def train_variant(work: Path, name: str, preset: str, overrides: list[str], *, world, minutes: float,
-                  checkpoint_minutes: float) -> Path:
+                  checkpoint_minutes: float, steps: int | None = None, extra_sets: tuple[str, ...] = ()) -> Path:
     run = work / "runs" / name
     if (run / "summary.json").is_file():
         return run  # already trained with this budget (delete the folder to retrain)
@@ -104,7 +105,15 @@ def train_variant(work: Path, name: str, preset: str, overrides: list[str], *, w
         import shutil
 
         shutil.rmtree(probe)
-    sets = [a for o in overrides for a in ("--set", o)]
+    sets = [a for o in overrides for a in ("--set", o)] + [a for o in extra_sets for a in ("--set", o)]
+    if steps is not None:  # a step budget: the same optimiser steps for every variant, whatever the host's speed
+        every = max(20, steps // max(1, round(minutes / checkpoint_minutes)))
+        print(f"{name}: {steps} steps, a checkpoint every {every}", flush=True)
+        run.parent.mkdir(parents=True, exist_ok=True)
+        polarbev("train", "--preset", preset, *sets, "--infos", str(infos), "--split", "all", "--dataroot", str(root),
+                 "--run-dir", str(run), "--max-steps", str(steps), "--set", f"train.checkpoint_every={every}",
+                 "--set", "train.keep_checkpoints=1000", "--set", "train.epochs=1000", log=work / "runs" / f"{name}.log")
+        return run
     polarbev("train", "--preset", preset, *sets, "--infos", str(infos), "--split", "check", "--dataroot", str(root),
              "--run-dir", str(probe), "--max-steps", "60", "--set", "train.log_every=20")
     lines = [json.loads(line) for line in (probe / "metrics.jsonl").read_text().splitlines()]
@@ -231,6 +240,11 @@ def main() -> None:
     ap.add_argument("--revolve", action="store_true")
     ap.add_argument("--throughput", action="store_true")
     ap.add_argument("--train-check", action="store_true")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="a step budget instead of --minutes: every variant trains this many steps (a checkpoint "
+                         "every steps / (minutes / checkpoint-minutes)), so a slower host cannot cut a schedule")
+    ap.add_argument("--threads", type=int, default=-1,
+                    help="train.threads of every run (-1: the engine's policy); e.g. 1 for two step-budget runs at once")
     args = ap.parse_args()
     work = args.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
@@ -249,7 +263,8 @@ def main() -> None:
         name, preset, overrides = parse_variant(spec)
         t0 = time.perf_counter()
         run = train_variant(work, name, preset, overrides, world=train_world, minutes=args.minutes,
-                            checkpoint_minutes=args.checkpoint_minutes)
+                            checkpoint_minutes=args.checkpoint_minutes, steps=args.steps,
+                            extra_sets=(f"train.threads={args.threads}",) if args.threads > 0 else ())
         summary = json.loads((run / "summary.json").read_text())
         old = done_rows.get(name)
         if old is not None and old["steps"] == summary["step"] and name in done["curves"]:
