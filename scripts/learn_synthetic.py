@@ -3,6 +3,7 @@
     python scripts/learn_synthetic.py --work /tmp/learn [--minutes 30] [--variants tiny-polar,tiny-cartesian]
         [--train-scenes 40] [--heldout-scenes 8] [--samples-per-scene 20] [--revolve] [--throughput]
         [--steps N] [--threads N]
+    python scripts/learn_synthetic.py --work /tmp/all --combine /tmp/run-a /tmp/run-b   # one report of both
 
 1. `make-synthetic` writes a training world (seed 11) and a held-out world (seed 22), each prepared into an
    info file of all its scenes (cached in --work; a folder with the same synthetic.json is reused).
@@ -245,9 +246,15 @@ def main() -> None:
                          "every steps / (minutes / checkpoint-minutes)), so a slower host cannot cut a schedule")
     ap.add_argument("--threads", type=int, default=-1,
                     help="train.threads of every run (-1: the engine's policy); e.g. 1 for two step-budget runs at once")
+    ap.add_argument("--combine", type=Path, nargs="+", default=None, metavar="WORK",
+                    help="train nothing: one report in --work/report of the rows and curves of these finished --work "
+                         "folders (e.g. step-budget runs made side by side, one variant each)")
     args = ap.parse_args()
     work = args.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
+    if args.combine:
+        combine_reports(args.combine, work / "report")
+        return
     train_world = make_world(work, "train_world", seed=TRAIN_SEED, scenes=args.train_scenes,
                              samples=args.samples_per_scene)
     held_world = make_world(work, "heldout_world", seed=HELDOUT_SEED, scenes=args.heldout_scenes,
@@ -296,10 +303,27 @@ def main() -> None:
                         "speedup_vs_plain_loop": summary["samples_per_s"] / tp["plain"]["samples_per_s"]})
         rows.append(row)
         (report / "learn_synthetic.json").write_text(json.dumps({"rows": rows, "curves": curves}, indent=2))
-    write_report(rows, curves, report)
+    write_report(rows, curves, report, x_axis="step" if args.steps is not None else "minutes")
 
 
-def write_report(rows: list[dict], curves: dict, report: Path) -> None:
+def combine_reports(works: list[Path], report: Path) -> None:
+    """One report of the variants of several finished --work folders, curves against optimiser steps."""
+    rows, curves = [], {}
+    for w in works:
+        part = json.loads((w / "report" / "learn_synthetic.json").read_text())
+        clash = sorted(set(curves) & set(part["curves"]))
+        if clash:
+            raise SystemExit(f"--combine: variant {clash[0]} is in more than one of the folders")
+        rows.extend(part["rows"])
+        curves.update(part["curves"])
+    report.mkdir(parents=True, exist_ok=True)
+    (report / "learn_synthetic.json").write_text(json.dumps({"rows": rows, "curves": curves}, indent=2))
+    write_report(rows, curves, report, x_axis="step")
+
+
+def write_report(rows: list[dict], curves: dict, report: Path, *, x_axis: str = "minutes") -> None:
+    """Table (terminal + CSV) and curves against `x_axis` ("minutes" of training, or optimiser "step": the axis
+    of step-budget runs, whose minutes depend on what else ran beside them)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -330,15 +354,15 @@ def write_report(rows: list[dict], curves: dict, report: Path) -> None:
     # held-out mAP, and mAVE over the mAVE of the same detections with zero velocity (< 1: velocity learned)
     fig, (ax, av) = plt.subplots(1, 2, figsize=(12, 4.5))
     for name, pts in curves.items():
-        minutes = [p["minutes"] for p in pts]
-        ax.plot(minutes, [p["mAP"] for p in pts], marker="o", label=name)
+        xs = [p[x_axis] for p in pts]
+        ax.plot(xs, [p["mAP"] for p in pts], marker="o", label=name)
         if all("zero_velocity_mAVE" in p for p in pts):  # curves of earlier versions lack it
-            av.plot(minutes, [p["mAVE"] / p["zero_velocity_mAVE"] for p in pts], marker="o", label=name)
+            av.plot(xs, [p["mAVE"] / p["zero_velocity_mAVE"] for p in pts], marker="o", label=name)
     ax.set_ylabel("held-out mAP")
     av.set_ylabel("held-out mAVE / zero-velocity mAVE")
     av.axhline(1.0, color="grey", lw=0.8)
     for a in (ax, av):
-        a.set_xlabel("training minutes (2 CPU cores)")
+        a.set_xlabel("optimiser steps" if x_axis == "step" else "training minutes (2 CPU cores)")
         a.grid(True, alpha=0.3)
         a.legend()
     fig.tight_layout()
