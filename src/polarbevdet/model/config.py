@@ -286,7 +286,11 @@ def tiny_polar() -> ModelConfig:
     time): no augmentation 0.066 vs 0.049 held-out mAP (the budget underfits: the model scored the same on its
     own training scenes as on held-out ones, so augmentation only slowed fitting); the 2D auxiliary head on
     0.049 vs off 0.033; the stem, NHWC, single-conv branches and 32 BEV channels ~1.9x the samples/s at
-    equal or better mAP."""
+    equal or better mAP.
+
+    The velocity loss x 4 (`head.velocity_weight`; a single-frame model keeps the recipe's x 0.2 on top): at 4800
+    steps the temporal twin's held-out mAVE 1.86 against 2.34 at x 2 (docs/training.md, fifth section); detection
+    catches up by then (NDS 0.267 vs 0.264), but is behind at half that budget."""
     cfg = ModelConfig(name="tiny-polar")
     cfg.data.image_size = (128, 352)
     cfg.image_encoder = ImageEncoderConfig(arch="tiny", frozen_stages=-1, stem="patch4", channels_last=True)
@@ -300,6 +304,7 @@ def tiny_polar() -> ModelConfig:
     cfg.head.head_channels = 32
     cfg.head.num_convs = 1
     cfg.head.min_radius = 1
+    cfg.head.velocity_weight = 4.0
     cfg.aux2d.mid_channels = 64
     cfg.augment.image_aug = False
     cfg.augment.bda = False
