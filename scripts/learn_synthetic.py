@@ -2,17 +2,18 @@
 
     python scripts/learn_synthetic.py --work /tmp/learn [--minutes 30] [--variants tiny-polar,tiny-cartesian]
         [--train-scenes 40] [--heldout-scenes 8] [--samples-per-scene 20] [--revolve] [--throughput]
-        [--steps N] [--threads N]
+        [--steps N [--checkpoints 4]] [--threads N]
     python scripts/learn_synthetic.py --work /tmp/all --combine /tmp/run-a /tmp/run-b   # one report of both
 
 1. `make-synthetic` writes a training world (seed 11) and a held-out world (seed 22), each prepared into an
    info file of all its scenes (cached in --work; a folder with the same synthetic.json is reused).
 2. Each variant (`NAME` = a model preset, or `NAME=preset:key=value;key=value` for overrides) trains with
    `polarbev train` for the same wall-clock budget on this machine (a subprocess: its own threads/workers
-   policy), with checkpoints every few minutes; or, with --steps, for the same number of optimiser steps.
+   policy), with checkpoints every few minutes; or, with --steps, for the same number of optimiser steps
+   (--checkpoints of them, evenly spaced; --minutes and --checkpoint-minutes are then unused).
 3. Every checkpoint's EMA weights are scored on every held-out sample (`eval --checkpoint`): the curve of
    held-out mAP, and of mAVE over the zero-velocity mAVE of the same detections, against training minutes
-   (PNG); the last one gives the table row (NDS, mAP, TP errors, AP
+   (or optimiser steps under --steps; PNG); the last one gives the table row (NDS, mAP, TP errors, AP
    per class) beside train samples/s, inference samples/s, data-wait fraction and peak memory. With
    --train-check it is also scored on 4 of its own training scenes (under- vs over-fitting).
 4. --throughput: the engine's samples/s beside (a) a pure compute step on one fixed batch and (b) a plain
@@ -44,6 +45,12 @@ def sh(args: list[str], *, log: Path | None = None, env: dict | None = None) -> 
     finally:
         if log:
             out.close()
+
+
+def fail(message: str) -> None:
+    """A bad argument: one line on stderr, exit status 2, nothing written."""
+    print(f"learn_synthetic: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
 
 
 def polarbev(*args: str, log: Path | None = None) -> None:
@@ -89,7 +96,8 @@ def parse_variant(text: str) -> tuple[str, str, list[str]]:
 
 
 def train_variant(work: Path, name: str, preset: str, overrides: list[str], *, world, minutes: float,
-                  checkpoint_minutes: float, steps: int | None = None, extra_sets: tuple[str, ...] = ()) -> Path:
+                  checkpoint_minutes: float, steps: int | None = None, checkpoints: int = 4,
+                  extra_sets: tuple[str, ...] = ()) -> Path:
     run = work / "runs" / name
     if (run / "summary.json").is_file():
         return run  # already trained with this budget (delete the folder to retrain)
@@ -108,7 +116,7 @@ def train_variant(work: Path, name: str, preset: str, overrides: list[str], *, w
         shutil.rmtree(probe)
     sets = [a for o in overrides for a in ("--set", o)] + [a for o in extra_sets for a in ("--set", o)]
     if steps is not None:  # a step budget: the same optimiser steps for every variant, whatever the host's speed
-        every = max(20, steps // max(1, round(minutes / checkpoint_minutes)))
+        every = max(20, steps // checkpoints)
         print(f"{name}: {steps} steps, a checkpoint every {every}", flush=True)
         run.parent.mkdir(parents=True, exist_ok=True)
         polarbev("train", "--preset", preset, *sets, "--infos", str(infos), "--split", "all", "--dataroot", str(root),
@@ -242,14 +250,25 @@ def main() -> None:
     ap.add_argument("--throughput", action="store_true")
     ap.add_argument("--train-check", action="store_true")
     ap.add_argument("--steps", type=int, default=None,
-                    help="a step budget instead of --minutes: every variant trains this many steps (a checkpoint "
-                         "every steps / (minutes / checkpoint-minutes)), so a slower host cannot cut a schedule")
+                    help="a step budget instead of --minutes: every variant trains this many steps, so a slower "
+                         "host cannot cut a schedule")
+    ap.add_argument("--checkpoints", type=int, default=4,
+                    help="with --steps: checkpoints per run, evenly spaced (each one scored on the held-out world)")
     ap.add_argument("--threads", type=int, default=-1,
                     help="train.threads of every run (-1: the engine's policy); e.g. 1 for two step-budget runs at once")
     ap.add_argument("--combine", type=Path, nargs="+", default=None, metavar="WORK",
                     help="train nothing: one report in --work/report of the rows and curves of these finished --work "
                          "folders (e.g. step-budget runs made side by side, one variant each)")
     args = ap.parse_args()
+    if args.steps is not None and args.steps < 1:
+        fail(f"--steps {args.steps}: expected a positive number of optimiser steps")
+    if args.checkpoints < 1:
+        fail(f"--checkpoints {args.checkpoints}: expected a positive count")
+    if args.threads == 0 or args.threads < -1:
+        fail(f"--threads {args.threads}: expected a positive count, or -1 for the engine's policy")
+    for w in args.combine or ():
+        if not (w / "report" / "learn_synthetic.json").is_file():
+            fail(f"--combine {w}: no report/learn_synthetic.json there (a finished --work folder is expected)")
     work = args.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
     if args.combine:
@@ -270,7 +289,7 @@ def main() -> None:
         name, preset, overrides = parse_variant(spec)
         t0 = time.perf_counter()
         run = train_variant(work, name, preset, overrides, world=train_world, minutes=args.minutes,
-                            checkpoint_minutes=args.checkpoint_minutes, steps=args.steps,
+                            checkpoint_minutes=args.checkpoint_minutes, steps=args.steps, checkpoints=args.checkpoints,
                             extra_sets=(f"train.threads={args.threads}",) if args.threads > 0 else ())
         summary = json.loads((run / "summary.json").read_text())
         old = done_rows.get(name)
@@ -313,7 +332,7 @@ def combine_reports(works: list[Path], report: Path) -> None:
         part = json.loads((w / "report" / "learn_synthetic.json").read_text())
         clash = sorted(set(curves) & set(part["curves"]))
         if clash:
-            raise SystemExit(f"--combine: variant {clash[0]} is in more than one of the folders")
+            fail(f"--combine: variant {clash[0]} is in more than one of the folders")
         rows.extend(part["rows"])
         curves.update(part["curves"])
     report.mkdir(parents=True, exist_ok=True)
