@@ -11,7 +11,7 @@
    official train/val lists so that the version `v1.0-trainval` resolves the official splits.
 2. Times, each in a fresh process (peak memory = that process's ru_maxrss):
    - ours: `prepare_data(..., splits="train,val", tables_only=True)` = parse the 13 tables + the info columns
-     of every scene (`load_sample_columns`) + `save_infos` per split (the whole of `polarbev prepare-data`);
+     of every scene (`samples.sample_arrays`, `samples.gt_arrays`) + `save_infos` per split (the whole of `polarbev prepare-data`);
    - ours: `load_infos` of the largest split + rebuilding 2,000 `SampleRecord`s from it;
    - the baseline: `NuScenes(version, dataroot)` of nuscenes-devkit (POLARBEV_DEVKIT_PYTHON or
      /tmp/devkit-venv), i.e. the devkit's table loading alone, before any conversion.
@@ -178,7 +178,8 @@ def timed(owner, name, label):
     setattr(owner, name, wrapper)
 timed(P, "load_tables_with_progress", "parent: the other 12 tables (msgspec under the schema)")
 timed(AC.AnnotationColumnsLoader, "result", "parent: its chunks of sample_annotation + joins (waits for the child)")
-timed(P, "load_sample_columns", "parent: info columns (samples, cameras, GT in ego), incl. the line above")
+timed(P, "sample_arrays", "parent: per-sample columns (cameras, poses)")
+timed(P, "gt_arrays", "parent: GT columns of each split (boxes in ego)")
 timed(P, "save_infos", "parent: save_infos (columns as they are)")
 summary = P.prepare_data(sys.argv[1], sys.argv[2], sys.argv[3], splits="train,val", tables_only=True)
 w2, c2 = time.perf_counter(), time.process_time()

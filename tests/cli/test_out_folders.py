@@ -190,15 +190,15 @@ def test_prepare_interrupted_while_writing_keeps_the_old_output(real_a, tmp_path
     out = tmp_path / "infos"
     assert run(capsys, ["prepare-data", "--dataroot", str(real_a), "--out", str(out)])[0] == 0
     before = digest(out)
-    real_save = prep.save_infos
+    real_finish = prep.InfoWriter.finish
     calls = []
 
-    def save_then_ctrl_c(*a, **k):
-        real_save(*a, **k)
+    def finish_then_ctrl_c(self, *a, **k):  # an info file is complete in the staging folder
+        real_finish(self, *a, **k)
         calls.append(1)
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(prep, "save_infos", save_then_ctrl_c)
+    monkeypatch.setattr(prep.InfoWriter, "finish", finish_then_ctrl_c)
     rc, err = run(capsys, ["prepare-data", "--dataroot", str(real_a), "--splits", "mini_train", "--out", str(out)])
     assert calls and rc == 130 and err.strip() == "interrupted"
     assert digest(out) == before and sorted(p.name for p in tmp_path.iterdir()) == ["infos"]

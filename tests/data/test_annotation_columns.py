@@ -69,3 +69,32 @@ def test_forked_prepare_writes_the_same_files(tmp_path, realgt_minival):
         outs[fork] = {p.name: p.read_bytes() for p in out.iterdir() if p.name != ".polarbev-output.json"}
     assert outs["1"].keys() == outs["0"].keys() == {"infos_mini_val.npz", "summary.json"}
     assert outs["1"] == outs["0"] == outs["general"]
+
+
+def test_inconsistent_links_give_the_general_path_velocities(tmp_path, realgt_minival):
+    """`next` is found through the annotation whose `prev` we are only where the table says so: a chain with a
+    skipped link (a.next = c while b.prev = a) and a one-sided link (b.prev = "" while a.next = b) give the
+    general path's velocities."""
+    import shutil
+
+    root = tmp_path / "links"
+    shutil.copytree(realgt_minival, root)
+    path = root / "v1.0-mini" / "sample_annotation.json"
+    records = json.loads(path.read_text())
+    by_token = {r["token"]: r for r in records}
+    chains = [r for r in records if r["prev"] == "" and r["next"] and by_token[r["next"]]["next"]]
+    a, a2 = chains[0], chains[1]
+    b = by_token[a["next"]]
+    a["next"] = b["next"]  # skips b; b.prev still names a
+    b2 = by_token[a2["next"]]
+    b2["prev"] = ""  # a2.next still names b2
+    path.write_text(json.dumps(records, indent=0))
+    tables = NuScenesTables(root, "v1.0-mini")
+    tokens = [s["token"] for s in tables.table("sample")]
+    columns = annotation_columns(root, "v1.0-mini")
+    assert columns is not None
+    fast = load_annotations_flat(tables, tokens, columns=columns)
+    ref = load_annotations_flat(NuScenesTables(root, "v1.0-mini"), tokens)
+    np.testing.assert_array_equal(fast.velocity, ref.velocity)
+    changed = [ref.tokens.index(t) for t in (a["token"], b2["token"])]
+    assert np.isfinite(ref.velocity[changed]).all()

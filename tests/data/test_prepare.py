@@ -301,3 +301,29 @@ def test_cli_default_dataroot_is_data_samples(tmp_path, capsys, monkeypatch):
     assert "car" in capsys.readouterr().out
     monkeypatch.setenv("POLARBEV_DATAROOT", str(tmp_path / "elsewhere"))
     assert default_dataroot() == tmp_path / "elsewhere"
+
+
+def test_info_writer_in_the_background_writes_what_save_infos_writes(tmp_path, realgt_minival):
+    from polarbevdet.data.infos import InfoWriter, save_infos
+    from polarbevdet.data.samples import load_sample_columns
+
+    columns = load_sample_columns(realgt_minival, "v1.0-mini", check_files=False)
+    save_infos(tmp_path / "a.npz", columns, meta={"x": 1})
+    writer = InfoWriter(tmp_path / "b.npz")
+    names = list(columns.arrays)
+    writer.add({n: columns.arrays[n] for n in names[:5]})
+    writer.add({n: columns.arrays[n] for n in names[5:]})
+    assert not (tmp_path / "b.npz").exists()  # published at finish only
+    writer.finish(columns, meta={"x": 1})
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+
+
+def test_info_writer_abort_leaves_nothing(tmp_path, realgt_minival):
+    from polarbevdet.data.infos import InfoWriter
+    from polarbevdet.data.samples import load_sample_columns
+
+    columns = load_sample_columns(realgt_minival, "v1.0-mini", check_files=False)
+    writer = InfoWriter(tmp_path / "c.npz")
+    writer.add(columns.arrays)
+    writer.abort()
+    assert list(tmp_path.iterdir()) == []

@@ -181,3 +181,12 @@ def test_box_corners_geometry():
     local = np.array([[sx * 2.0, sy * 1.0, sz * 0.75] for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)])
     ref = local @ r.T + center[0]
     assert sorted(map(tuple, np.round(ref, 9))) == sorted(map(tuple, np.round(c, 9)))
+
+
+def test_quat_x_axis_is_the_first_column_of_the_matrix():
+    from polarbevdet.geometry.transforms import quat_x_axis
+
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(500, 4)) * rng.uniform(0.1, 10.0, size=(500, 1))  # not unit: both normalise
+    np.testing.assert_allclose(quat_x_axis(q), quat_to_matrix(q)[:, :, 0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(quat_x_axis(q[0]), quat_to_matrix(q[0])[:, 0], rtol=0, atol=1e-15)

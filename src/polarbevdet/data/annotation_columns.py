@@ -1,11 +1,11 @@
 """Fast path of the GT annotations for `prepare-data`: the whole `sample_annotation` table as columns.
 
 `polarbevdet.data.annotations` is the reference (general path: any table, one-line errors for every malformed
-record). This module accelerates well-formed tables: `annotation_parse.decode_part` turns the JSON text into
-numpy columns (tokens as bytes, no Python string per token); here the columns are joined to the other tables
-(sample rows, instance classes, attribute names: sorted numeric keys of the hex tokens), linked (prev/next)
-and given their velocities by the devkit rule (`annotations.devkit_velocity`). `AnnotationColumnsLoader`
-shares the decoding between two processes through a queue of chunks of the file.
+record). This module accelerates well-formed tables: `annotation_parse.decode_part` turns each chunk of the JSON
+text into numpy columns (tokens as bytes, no Python string per token) and `annotation_join.AnnotationJoin` joins
+it to the small tables (sample rows, instance classes, attribute names: sorted numeric keys of the hex tokens)
+where it was decoded; here the chunks are linked (prev/next) and given their velocities by the devkit rule
+(`annotations.devkit_velocity`). `AnnotationColumnsLoader` shares the chunks between two processes (a queue).
 
 Whenever anything is unusual (a bad type, a dangling or repeated token, a non-hex token, an unknown attribute,
 an annotation whose neighbour is of a dropped category) the result is None and the caller takes the general
@@ -25,16 +25,54 @@ from typing import Any
 
 import numpy as np
 
-from polarbevdet.data.annotation_parse import chunk, chunk_bounds, decode_part, hex_keys
-from polarbevdet.data.annotations import RACK, FlatAnnotations, devkit_velocity, instance_classes
-from polarbevdet.data.classes import ATTRIBUTE_SET, DETECTION_CLASSES
-from polarbevdet.data.info_columns import CodedAnnotations, bytes_array, decode
+from polarbevdet.data.annotation_join import RACK_LABEL, AnnotationJoin, KeyIndex
+from polarbevdet.data.annotation_parse import chunk, chunk_bounds, decode_part
+from polarbevdet.data.annotations import FlatAnnotations, devkit_velocity
+from polarbevdet.data.classes import DETECTION_CLASSES
+from polarbevdet.data.info_columns import CodedAnnotations, decode
 from polarbevdet.data.tables import NuScenesTables, gc_paused
-from polarbevdet.errors import UserError
 from polarbevdet.utils.forked import SharedBuffer, fork_allowed, kill_child, receive_message, send_message, spawn
 
-RACK_LABEL = -2  # `AnnotationColumns.label` of a bicycle rack
 _KEEP_ALIVE: list = []  # what a child parsed: freed by os._exit, not one object at a time
+
+
+class Chunks:
+    """Where the rows of each decoded chunk start among all rows (file order), and the last rows resolved."""
+
+    def __init__(self, lengths: list[int]) -> None:
+        self.starts = np.concatenate([[0], np.cumsum(lengths, dtype=np.int64)])
+        self._last: tuple[np.ndarray, list] | None = None
+
+    def plan(self, rows: np.ndarray) -> list[tuple[Any, np.ndarray]]:
+        """For each chunk: (where in the result, which of its rows) of the global `rows`."""
+        if self._last is not None and self._last[0] is rows:
+            return self._last[1]
+        part = np.searchsorted(self.starts, rows, side="right") - 1
+        order = None if (part[1:] >= part[:-1]).all() else np.argsort(part, kind="stable")
+        cut = np.searchsorted(part if order is None else part[order], np.arange(len(self.starts)))
+        plan = []
+        for c in range(len(self.starts) - 1):
+            where = slice(cut[c], cut[c + 1]) if order is None else order[cut[c]:cut[c + 1]]
+            plan.append((where, rows[where] - self.starts[c]))
+        self._last = (rows, plan)
+        return plan
+
+
+class Parted:
+    """One column of the decoded chunks, kept as the chunks' arrays: rows are gathered without concatenating."""
+
+    def __init__(self, arrays: list[np.ndarray], chunks: Chunks) -> None:
+        self.arrays, self.chunks = arrays, chunks
+
+    def __len__(self) -> int:
+        return int(self.chunks.starts[-1])
+
+    def __getitem__(self, rows: np.ndarray) -> np.ndarray:
+        first = self.arrays[0]
+        out = np.empty((len(rows), *first.shape[1:]), dtype=first.dtype)
+        for (where, mine), a in zip(self.chunks.plan(rows), self.arrays):
+            out[where] = a[mine]
+        return out
 
 
 @dataclass
@@ -44,18 +82,18 @@ class AnnotationColumns:
 
     sample_row: np.ndarray  # N int64  row of the annotation's sample in table `sample`
     label: np.ndarray  # N int64  index into DETECTION_CLASSES, or RACK_LABEL
-    token: np.ndarray  # N 'S32'
-    instance_token: np.ndarray  # N 'S32'
+    token: np.ndarray | Parted  # N 'S32'
+    instance_token: np.ndarray | Parted  # N 'S32'
     attribute: np.ndarray  # N int64  index into attribute_vocab ('' first)
     attribute_vocab: list[str]
     visibility: np.ndarray  # N int64  index into visibility_vocab
     visibility_vocab: list[str]
     translation: np.ndarray  # N, 3
-    size_wlh: np.ndarray  # N, 3
-    rotation: np.ndarray  # N, 4
+    size_wlh: np.ndarray | Parted  # N, 3
+    rotation: np.ndarray | Parted  # N, 4
     velocity: np.ndarray  # N, 2  devkit box_velocity rule (`annotations.devkit_velocity`)
-    num_lidar_pts: np.ndarray  # N int64
-    num_radar_pts: np.ndarray  # N int64
+    num_lidar_pts: np.ndarray | Parted  # N int64
+    num_radar_pts: np.ndarray | Parted  # N int64
 
     def _rows(self, tables: NuScenesTables, order_tokens: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(position among `order_tokens` of every row, detection rows, rack rows), each sample-major."""
@@ -109,133 +147,76 @@ def _trimmed(tokens: np.ndarray) -> np.ndarray:
     return tokens if tokens.size else np.zeros(0, dtype="S1")
 
 
-# -- joining the decoded parts to the other tables ----------------------------------------------------------------
-class _KeyIndex:
-    """Positions of 32-hex tokens among unique ones, by binary search on their numeric keys (`hex_keys`)."""
-
-    def __init__(self, keys: np.ndarray) -> None:
-        self.order = np.argsort(keys[:, 0], kind="stable")
-        self.hi, self.lo = keys[self.order, 0], keys[self.order, 1]
-        self.unique = bool((self.hi[1:] != self.hi[:-1]).all())  # equal upper halves: the dict path decides
-
-    def find(self, q: np.ndarray) -> np.ndarray:
-        """Position of each query key, -1 where it is absent."""
-        if not self.hi.size:
-            return np.full(len(q), -1, dtype=np.int64)
-        qo = np.argsort(q[:, 0])  # sorted queries: a much faster search
-        j = np.empty(len(q), dtype=np.int64)
-        j[qo] = np.minimum(np.searchsorted(self.hi, q[qo, 0]), self.hi.size - 1)
-        hit = (self.hi[j] == q[:, 0]) & (self.lo[j] == q[:, 1])
-        return np.where(hit, self.order[j], -1)
-
-    def find_runs(self, q: np.ndarray) -> np.ndarray:
-        """`find` for queries that come in runs of equal keys (annotations grouped by sample)."""
-        if not len(q):
-            return np.zeros(0, dtype=np.int64)
-        starts = np.flatnonzero(np.concatenate([[True], (q[1:] != q[:-1]).any(axis=1)]))
-        return np.repeat(self.find(q[starts]), np.diff(np.append(starts, len(q))))
-
-
-def _hex_tokens(strings: list[str]) -> np.ndarray | None:
-    """Table tokens as 'S32' if every one is 32 lowercase hex digits, else None."""
-    try:
-        arr = bytes_array(strings) if strings else np.zeros(0, dtype="S32")
-    except UserError:
-        return None
-    if arr.dtype != np.dtype("S32") and arr.size:
-        return None
-    digits = arr.view(np.uint8)
-    ok = np.zeros(256, dtype=bool)
-    ok[np.frombuffer(b"0123456789abcdef", dtype=np.uint8)] = True
-    return arr if ok[digits].all() else None
+# -- linking the joined parts -------------------------------------------------------------------------------------
+PARTED = ("token", "instance_token", "size", "rotation", "num_lidar_pts", "num_radar_pts")  # not concatenated
 
 
 def _joined(parts_: list[dict[str, Any]]) -> dict[str, Any]:
-    if len(parts_) == 1:
-        return parts_[0]
+    """The columns of the parts: those the link needs concatenated, `PARTED` ones as `Parted`."""
     vocab = list(dict.fromkeys(v for p in parts_ for v in p["visibility_vocab"]))
     index = {v: i for i, v in enumerate(vocab)}
+    chunks = Chunks([len(p["label"]) for p in parts_])
     out: dict[str, Any] = {"visibility_vocab": vocab}
     out["visibility"] = np.concatenate([np.array([index[v] for v in p["visibility_vocab"]], dtype=np.int16)[
         p["visibility"]] if len(p["visibility"]) else p["visibility"] for p in parts_])
     for name in parts_[0]:
         if name not in out:
-            out[name] = np.concatenate([p[name] for p in parts_])
+            arrays = [p[name] for p in parts_]
+            out[name] = Parted(arrays, chunks) if name in PARTED else np.concatenate(arrays)
     return out
 
 
-def build_columns(tables: NuScenesTables, parts_: list[dict[str, Any]]) -> AnnotationColumns | None:
-    """`AnnotationColumns` of the decoded parts (`annotation_parse.decode_part`, in file order), or None."""
+def build_columns(join: AnnotationJoin, parts_: list[dict[str, Any]]) -> AnnotationColumns | None:
+    """`AnnotationColumns` of the joined parts (`AnnotationJoin.apply` of `annotation_parse.decode_part`, in file
+    order): prev/next linked by token, velocities by the devkit rule; None when the fast path does not apply."""
     p = _joined(parts_)
-    try:
-        samples = tables.table("sample")
-        sample_tokens = _hex_tokens([s.get("token") for s in samples])
-        ts = [s.get("timestamp") for s in samples]
-        inst_class = instance_classes(tables)
-        attr_names = {a.get("token"): a.get("name") for a in tables.table("attribute")}
-    except UserError:
-        return None
-    inst_tokens = _hex_tokens(list(inst_class))
-    attr_tokens = _hex_tokens(list(attr_names))
-    if sample_tokens is None or inst_tokens is None or attr_tokens is None or not set(map(type, ts)) <= {int}:
-        return None
-    rows = _KeyIndex(hex_keys(sample_tokens)).find_runs(p["sample_token_key"])
-    inst = _KeyIndex(hex_keys(inst_tokens)).find(p["instance_token_key"])
-    if (rows < 0).any() or (inst < 0).any():
-        return None  # a dangling reference: the general path names it
-    code = {c: i for i, c in enumerate(DETECTION_CLASSES)}
-    code[RACK], code[None] = RACK_LABEL, -1
-    label = np.array([code[c] for c in inst_class.values()], dtype=np.int64)[inst]
-
-    names = list(attr_names.values())  # attribute: '' or one of the 8 names of the table
-    has_attr = p["has_attribute"]
-    attr_pos = _KeyIndex(hex_keys(attr_tokens)).find(p["attribute_key"][has_attr])
-    if (attr_pos < 0).any() or not set(names[i] for i in np.unique(attr_pos).tolist()) <= ATTRIBUTE_SET:
-        return None
-    attribute = np.zeros(len(label), dtype=np.int64)
-    attribute[has_attr] = attr_pos + 1
-
-    index = _KeyIndex(p["token_key"])
+    rows, label, trans = p["sample_row"], p["label"].astype(np.int64), p["translation"]
+    n = len(label)
+    index = KeyIndex(np.concatenate([p["token_key"], p["dropped_token_key"]]))  # rows >= n: dropped ones
     if not index.unique:
         return None
-    neighbour = {}
+    has = {name: p[f"has_{name}"] for name in ("prev", "next")}
+    pos = {"prev": np.full(n, -1, dtype=np.int64), "next": np.full(n, -1, dtype=np.int64)}
+    pos["prev"][has["prev"]] = index.find(p["prev_key"][has["prev"]])
+    # next = the annotation whose prev we are, as every consistent table has it: checked against the `next`
+    # field, and searched for only where that does not hold
+    linked = np.flatnonzero((pos["prev"] >= 0) & (pos["prev"] < n))  # rows whose prev is a kept row
+    pos["next"][pos["prev"][linked]] = linked
+    guess = pos["next"]
+    ok = has["next"] & (guess >= 0)
+    ok[ok] = (p["next_key"][ok] == p["token_key"][guess[ok]]).all(axis=1)
+    pos["next"][~ok] = -1
+    rest = np.flatnonzero(has["next"] & ~ok)
+    pos["next"][rest] = index.find(p["next_key"][rest])
+    found = np.concatenate([pos["prev"][has["prev"]], pos["next"][has["next"]]])
+    if ((found < 0) | (found >= n)).any():
+        return None  # dangling, or a neighbour of a dropped category (same instance: not in real data): general path
+    ts = join.sample_timestamp[rows]
+    ends = {}
     for name in ("prev", "next"):
-        has = p[f"has_{name}"]
-        pos = np.full(len(label), -1, dtype=np.int64)
-        pos[has] = index.find(p[f"{name}_key"][has])
-        if (pos[has] < 0).any():
-            return None
-        neighbour[name] = pos
-    keep = np.flatnonzero(label != -1)
-    pos_k = np.full(len(label), -1, dtype=np.int64)
-    pos_k[keep] = np.arange(keep.size)
-    prev, nxt = neighbour["prev"][keep], neighbour["next"][keep]
-    has_prev, has_next = prev >= 0, nxt >= 0
-    if (pos_k[prev[has_prev]] < 0).any() or (pos_k[nxt[has_next]] < 0).any():
-        return None  # a neighbour of a dropped category (same instance: not in real data): general path
-    trans = p["translation"][keep]
-    ts_all = np.asarray(ts, dtype=np.int64)[rows]
-    first_t, first_ts = trans.copy(), ts_all[keep]
-    last_t, last_ts = trans.copy(), ts_all[keep]
-    first_t[has_prev], first_ts[has_prev] = trans[pos_k[prev[has_prev]]], ts_all[prev[has_prev]]
-    last_t[has_next], last_ts[has_next] = trans[pos_k[nxt[has_next]]], ts_all[nxt[has_next]]
-    vel = devkit_velocity(first_t, first_ts, last_t, last_ts, has_prev=has_prev, has_next=has_next)
+        t, when = trans.copy(), ts.copy()
+        t[has[name]], when[has[name]] = trans[pos[name][has[name]]], ts[pos[name][has[name]]]
+        ends[name] = (t, when)
+    vel = devkit_velocity(*ends["prev"], *ends["next"], has_prev=has["prev"], has_next=has["next"])
     return AnnotationColumns(
-        sample_row=rows[keep], label=label[keep], token=p["token"][keep], instance_token=p["instance_token"][keep],
-        attribute=attribute[keep], attribute_vocab=["", *names], visibility=p["visibility"][keep].astype(np.int64),
-        visibility_vocab=list(p["visibility_vocab"]), translation=trans, size_wlh=p["size"][keep],
-        rotation=p["rotation"][keep], velocity=vel, num_lidar_pts=p["num_lidar_pts"][keep],
-        num_radar_pts=p["num_radar_pts"][keep])
+        sample_row=rows, label=label, token=p["token"], instance_token=p["instance_token"],
+        attribute=p["attribute"].astype(np.int64), attribute_vocab=["", *join.attribute_names],
+        visibility=p["visibility"].astype(np.int64), visibility_vocab=list(p["visibility_vocab"]),
+        translation=trans, size_wlh=p["size"], rotation=p["rotation"], velocity=vel,
+        num_lidar_pts=p["num_lidar_pts"], num_radar_pts=p["num_radar_pts"])
+
+
+def _decode_joined(join: AnnotationJoin, buf: Any) -> dict[str, Any] | None:
+    part = decode_part(buf)
+    return join.apply(part) if part is not None else None
 
 
 def annotation_columns(dataroot: str | os.PathLike, version: str) -> AnnotationColumns | None:
-    """`AnnotationColumns` of `<dataroot>/<version>/`, in-process and in one piece; None when the fast path does
-    not apply (module docstring)."""
+    """`AnnotationColumns` of `<dataroot>/<version>/`, in-process; None when the fast path does not apply (module
+    docstring)."""
     tables = NuScenesTables(dataroot, version)
     with gc_paused():
-        data = _read(tables)
-        part = decode_part(data) if data is not None else None
-        return build_columns(tables, [part]) if part is not None else None
+        return _in_process(tables, _read(tables))
 
 
 def _read(tables: NuScenesTables) -> Any:
@@ -248,10 +229,29 @@ def _read(tables: NuScenesTables) -> Any:
         return None
 
 
-# -- two processes, one queue of chunks ---------------------------------------------------------------------
 CHUNK_BYTES = 32 << 20  # about 60k annotations: fine enough to balance, coarse enough to be cheap
 
 
+def _bounds(data: Any) -> list[int] | None:
+    """`chunk_bounds` of the whole text in chunks of about CHUNK_BYTES (None: general path)."""
+    return chunk_bounds(data, min(255, max(1, len(data) // CHUNK_BYTES)))
+
+
+def _in_process(tables: NuScenesTables, data: Any, bounds: list[int] | None = None) -> AnnotationColumns | None:
+    """All chunks decoded and joined here, one after the other."""
+    bounds = bounds or (_bounds(data) if data is not None else None)
+    join = AnnotationJoin.from_tables(tables) if bounds is not None else None
+    if join is None:
+        return None
+    parts = []
+    for j in range(len(bounds) - 1):
+        parts.append(_decode_joined(join, chunk(data, bounds, j)))
+        if parts[-1] is None:
+            return None
+    return build_columns(join, parts)
+
+
+# -- two processes, one queue of chunks ---------------------------------------------------------------------
 def _fork_enabled() -> bool:
     """As the metric's loader: not without `os.fork`, with POLARBEV_PREPARE_FORK=0, or once torch is imported."""
     return fork_allowed("POLARBEV_PREPARE_FORK")
@@ -263,15 +263,21 @@ def _take(queue_fd: int) -> int | None:
     return b[0] if b else None
 
 
-def _child(w: int, data: Any, bounds: list[int], queue_fd: int, shared: SharedBuffer) -> None:  # pragma: no cover
+def _child(w: int, tables: NuScenesTables, data: Any, bounds: list[int], queue_fd: int,
+           shared: SharedBuffer) -> None:  # pragma: no cover
     try:
         with os.fdopen(w, "wb") as f:
             try:
-                while (j := _take(queue_fd)) is not None:
-                    part = decode_part(chunk(data, bounds, j))
+                with gc_paused():
+                    join = AnnotationJoin.from_tables(tables)  # its own parse of the four small tables
+                while join is not None and (j := _take(queue_fd)) is not None:
+                    with gc_paused():
+                        part = _decode_joined(join, chunk(data, bounds, j))
                     send_message(f, header={"chunk": j, "ok": part is not None}, columns=part, shared=shared)
                     if part is None:
                         break
+                if join is None:
+                    send_message(f, header={"chunk": -1, "ok": False})
                 send_message(f, header={"done": True})
             except BaseException:
                 send_message(f, header={"error": traceback.format_exc()})
@@ -292,12 +298,8 @@ class AnnotationColumnsLoader:
         self._tables = NuScenesTables(dataroot, version)
         self._pid: int | None = None
         self._data: Any = _read(self._tables)
-        self._bounds: list[int] | None = None
-        if self._data is None or not _fork_enabled():
-            return
-        self._bounds = chunk_bounds(self._data, min(255, max(1, len(self._data) // CHUNK_BYTES)))
-        if self._bounds is None or len(self._bounds) < 3:
-            self._bounds = None
+        self._bounds = _bounds(self._data) if self._data is not None else None
+        if self._bounds is None or len(self._bounds) < 3 or not _fork_enabled():
             return
         n = len(self._bounds) - 1
         qr, qw = os.pipe()
@@ -305,28 +307,32 @@ class AnnotationColumnsLoader:
         os.close(qw)
         self._queue = qr
         self._shared = SharedBuffer(len(self._data))  # the columns of a chunk take less than its text
-        data, bounds, shared = self._data, self._bounds, self._shared
-        self._pid, self._r = spawn(lambda w: _child(w, data, bounds, qr, shared))
+        tables, data, bounds, shared = self._tables, self._data, self._bounds, self._shared
+        self._pid, self._r = spawn(lambda w: _child(w, tables, data, bounds, qr, shared))
 
     def result(self, tables: NuScenesTables | None = None) -> AnnotationColumns | None:
         """The columns (None: general path). `tables`: the parent's tables, already parsed (reused)."""
         tables = tables or self._tables
         data, self._data = self._data, None
-        pid, self._pid = self._pid, None
-        if data is None:
+        if data is None or self._bounds is None:
+            self.cancel()
             return None
         with gc_paused():
-            if pid is None:
-                part = decode_part(data)
-                return build_columns(tables, [part]) if part is not None else None
-            return self._together(tables, data, pid)
+            if self._pid is None:
+                return _in_process(tables, data, self._bounds)
+            join = AnnotationJoin.from_tables(tables)
+            if join is None:
+                self.cancel()
+                return None
+            pid, self._pid = self._pid, None
+            return self._together(join, data, pid)
 
-    def _together(self, tables: NuScenesTables, data: Any, pid: int) -> AnnotationColumns | None:
-        got: dict[int, dict[str, Any]] = {}
+    def _together(self, join: AnnotationJoin, data: Any, pid: int) -> AnnotationColumns | None:
+        got: dict[int, dict[str, Any] | None] = {}
         ok, finished = True, False
         try:
             while ok and (j := _take(self._queue)) is not None:
-                got[j] = decode_part(chunk(data, self._bounds, j))
+                got[j] = _decode_joined(join, chunk(data, self._bounds, j))
                 ok = got[j] is not None
             with os.fdopen(self._r, "rb") as f:
                 while ok:
@@ -345,7 +351,7 @@ class AnnotationColumnsLoader:
                 kill_child(pid, self._r)
         if not ok or len(got) != len(self._bounds) - 1:
             return None
-        columns = build_columns(tables, [got[j] for j in range(len(got))])
+        columns = build_columns(join, [got[j] for j in range(len(got))])
         self._shared = None  # the child's arrays were copied into the columns
         return columns
 

@@ -1,46 +1,55 @@
 """Decode (a range of the records of) `sample_annotation.json` straight into numpy columns.
 
-The fast path of `annotation_columns`: msgspec decodes the records under the strict schema, keeping every token
-field as its raw JSON text (`msgspec.Raw`: no Python string is made for the ~7 million tokens of trainval), and
-numpy then checks and packs the raw texts. It applies to well-formed tables only — every record has exactly
-the 12 fields (the ':' count of the text is 12 per record: no repeated key, no unknown field), every token is a
-32-digit lowercase hex string (all nuScenes tokens are), `prev` / `next` such a token or "", `attribute_tokens`
-a list of at most one; anything else returns None and the caller takes the general path, which names the
-problem. Processes can share the work by chunks of whole records (`chunk_bounds`, `chunk`: patched in place, no
-copy of the text).
+The fast path of `annotation_columns`: msgspec decodes the records under the strict schema (every one of the 12
+fields present, no other) and makes Python objects only for the numbers; every token field is left as raw JSON
+(`msgspec.Raw`, never looked at) and read from the text itself with numpy: the position of every string (its
+quotes), which strings are keys (followed by ':'), and the string that each token key's value is. No Python
+string is made for the ~8 million tokens of trainval.
+
+It applies to well-formed tables only: no backslash in the text (then quotes alone delimit the strings), exactly
+12 keys per record (no repeated key), every token a string of 32 lowercase hex digits, `prev` / `next` such a
+token or "", `attribute_tokens` a list of at most one. Anything else returns None and the caller takes the general
+path, which names the problem. Processes share the work by chunks of whole records (`chunk_bounds`, `chunk`:
+patched in place, no copy of the text).
 """
 
 from __future__ import annotations
 
 from functools import lru_cache
-from itertools import chain, compress
+from itertools import chain
 from operator import attrgetter
 from typing import Any
 
 import msgspec
 import numpy as np
-
-from polarbevdet.utils.strict_json import count_colons
+from numpy.lib.stride_tricks import as_strided
 
 _FIELDS = 12
-_QUOTE, _LBRACKET, _RBRACKET = 34, 91, 93
+_QUOTE, _COLON, _LBRACKET, _RBRACKET, _BACKSLASH = 34, 58, 91, 93, 92
 _HEX = np.zeros(256, dtype=bool)
 _HEX[np.frombuffer(b"0123456789abcdef", dtype=np.uint8)] = True
 _SPACE = np.zeros(256, dtype=bool)
 _SPACE[[9, 10, 13, 32]] = True
-_NIBBLE = np.zeros(256, dtype=np.uint8)
+_NIBBLE = np.full(256, 255, dtype=np.uint8)  # 255: not a lowercase hex digit
 _NIBBLE[np.frombuffer(b"0123456789abcdef", dtype=np.uint8)] = np.arange(16, dtype=np.uint8)
-KEYED = ("token", "sample_token", "instance_token", "prev", "next", "attribute")  # also given as `<name>_key`
+
+# The keys with string values, told apart by (length, first letter) among the 12 field names.
+TOKEN_FIELDS = ("token", "sample_token", "instance_token", "prev", "next")
+_ATTRIBUTE = len(TOKEN_FIELDS) + 1
+_KEY_CODE = np.zeros((17, 256), dtype=np.int8)  # 0: a numeric field, k + 1: TOKEN_FIELDS[k], _ATTRIBUTE
+for _k, _name in enumerate((*TOKEN_FIELDS, "attribute_tokens")):
+    _KEY_CODE[len(_name), ord(_name[0])] = _k + 1
 
 
 def hex_keys(tokens: np.ndarray) -> np.ndarray:
     """'S32' lowercase-hex tokens -> (N, 2) uint64, one-to-one (numeric order = text order); b"" -> 0, 0."""
-    nib = _NIBBLE[np.ascontiguousarray(tokens, dtype="S32").view(np.uint8).reshape(-1, 32)]
-    packed = np.ascontiguousarray((nib[:, 0::2] << 4) | nib[:, 1::2])  # N, 16: the token's 16 bytes
-    return packed.view(">u8").astype(np.uint64).reshape(-1, 2)
+    digits = np.ascontiguousarray(tokens, dtype="S32").view(np.uint8).reshape(-1, 32)
+    nib = _NIBBLE[digits]
+    nib[digits == 0] = 0  # the padding of b""
+    return _packed(nib)
 
 
-class _Ann(msgspec.Struct, gc=False):
+class _Ann(msgspec.Struct, gc=False, forbid_unknown_fields=True):
     token: msgspec.Raw
     sample_token: msgspec.Raw
     instance_token: msgspec.Raw
@@ -104,13 +113,16 @@ def chunk(buf: Any, bounds: list[int], j: int) -> memoryview:
 
 
 def decode_part(buf: Any, keep_alive: list | None = None) -> dict[str, Any] | None:
-    """Columns of the records of the JSON array `buf`, or None when the fast path does not apply.
+    """Columns of the records of the JSON array `buf` (table order), or None when the fast path does not apply.
 
     `token` and `instance_token` as 'S32' arrays (the info files store them); the `hex_keys` of every token field
-    (`<name>_key`: the joins sort and search numbers; computed here so that two processes share the work) and
-    `has_prev` / `has_next` / `has_attribute`; `visibility` int16 codes into
-    `visibility_vocab` (None -> ""), floats (N, 3|4), ints (N,). `keep_alive` takes the decoded records (for a
-    process about to `os._exit`, so that they are not freed one by one)."""
+    as `<name>_key` and of the attribute as `attribute_key` (the joins sort and search numbers; computed here so
+    that processes share the work), `has_prev` / `has_next` / `has_attribute`; `visibility` int16 codes into
+    `visibility_vocab` (None -> ""); `translation`, `size` (N, 3), `rotation` (N, 4), the two point counts (N,).
+    `keep_alive` takes the decoded records (for a process about to `os._exit`: not freed one by one)."""
+    a = np.frombuffer(buf, dtype=np.uint8)
+    if (a == _BACKSLASH).any():
+        return None  # an escape: quotes alone no longer delimit the strings
     try:
         recs = _decoder().decode(buf)
     except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
@@ -118,31 +130,25 @@ def decode_part(buf: Any, keep_alive: list | None = None) -> dict[str, Any] | No
     if keep_alive is not None:
         keep_alive.append(recs)
     n = len(recs)
-    if count_colons(buf) != _FIELDS * n:
+    values = _token_values(a, n)
+    if values is None:
         return None
-    raw = lambda f: list(map(attrgetter(f), recs))  # noqa: E731
     out: dict[str, Any] = {}
-    for name in ("token", "sample_token", "instance_token"):
-        out[name] = _tokens(raw(name))
-        if out[name] is None:
-            return None
-    for name in ("prev", "next"):
-        out[name] = _optional_tokens(raw(name))
-        if out[name] is None:
-            return None
-    out["attribute"] = _attribute_tokens(raw("attribute_tokens"))
-    if out["attribute"] is None:
-        return None
+    for name, (keys, digits, has) in values.items():
+        if has.all():
+            out[f"{name}_key"] = keys
+        else:
+            out[f"{name}_key"] = np.zeros((n, 2), dtype=np.uint64)
+            out[f"{name}_key"][has] = keys
+        if name in ("token", "instance_token"):
+            out[name] = digits.view("S32").reshape(n)
+        elif name in ("prev", "next", "attribute"):
+            out[f"has_{name}"] = has
     vis = [v or "" for v in map(attrgetter("visibility_token"), recs)]
     vocab = list(dict.fromkeys(vis))
     index = {v: i for i, v in enumerate(vocab)}
     out["visibility"] = np.fromiter(map(index.__getitem__, vis), dtype=np.int16, count=n)
     out["visibility_vocab"] = vocab
-    for name in KEYED:
-        out[f"{name}_key"] = hex_keys(out[name])
-    for name in ("prev", "next", "attribute"):  # only their keys and whether there is one travel on
-        out[f"has_{name}"] = out.pop(name) != b""
-    del out["sample_token"]
     # one pass for the ten numbers of each record, one for the two counts
     nested = chain.from_iterable(map(attrgetter("translation", "size", "rotation"), recs))
     floats = np.fromiter(chain.from_iterable(nested), dtype=np.float64, count=10 * n).reshape(n, 10)
@@ -153,60 +159,70 @@ def decode_part(buf: Any, keep_alive: list | None = None) -> dict[str, Any] | No
     return out
 
 
-def _tokens(raws: list) -> np.ndarray | None:
-    """Raw JSON strings of exactly 32 lowercase hex digits -> 'S32' array (None if any is not)."""
-    n = len(raws)
-    blob = np.frombuffer(b"".join(raws), dtype=np.uint8)
-    if blob.size != 34 * n:
-        return None
-    rows = blob.reshape(n, 34)
-    if not ((rows[:, 0] == _QUOTE).all() and (rows[:, 33] == _QUOTE).all() and _HEX[rows[:, 1:33]].all()):
-        return None
-    return np.ascontiguousarray(rows[:, 1:33]).view("S32").reshape(n)
+def _skip_space(a: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """The first position >= each of `pos` that holds no JSON whitespace (the text ends with ']': no overrun)."""
+    pos = pos.copy()
+    todo = np.flatnonzero(_SPACE[a[pos]])
+    while todo.size:
+        pos[todo] += 1
+        todo = todo[_SPACE[a[pos[todo]]]]
+    return pos
 
 
-def _optional_tokens(raws: list) -> np.ndarray | None:
-    """As `_tokens`, where "" (no neighbour) gives b""."""
-    n = len(raws)
-    lens = np.fromiter(map(len, raws), dtype=np.int64, count=n)
-    some = lens == 34
-    empty = ~some
-    if not (some | (lens == 2)).all() or b"".join(compress(raws, empty.tolist())) != b'""' * int(empty.sum()):
-        return None  # a 2-byte value other than "" (e.g. 12, [])
-    out = np.zeros(n, dtype="S32")
-    if some.any():
-        tok = _tokens(list(compress(raws, some.tolist())))
-        if tok is None:
+def _token_values(a: np.ndarray, n: int) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
+    """From the text `a` of `n` records that msgspec accepted (the 12 fields, each at least once): for each
+    `TOKEN_FIELDS` name and "attribute", (the (K, 2) `hex_keys` and (K, 32) uint8 digits of the K records that have
+    one, which records: (n,) bool); None unless every value is as the module docstring says."""
+    if n == 0:
+        return {name: (np.zeros((0, 2), np.uint64), np.zeros((0, 32), np.uint8), np.zeros(0, bool))
+                for name in (*TOKEN_FIELDS, "attribute")}
+    q = np.flatnonzero(a == _QUOTE)
+    start, end = q[0::2], q[1::2]  # no backslash: quotes pair up
+    if start.size != end.size:
+        return None
+    after = _skip_space(a, end + 1)  # the ':' of a key, else ',', ']' or '}'
+    keys = np.flatnonzero(a[after] == _COLON)  # string numbers of the keys
+    if keys.size != _FIELDS * n:
+        return None  # a repeated key (the 12 names are all there)
+    code = _KEY_CODE.ravel()[np.minimum(end[keys] - start[keys] - 1, 16) * 256 + a[start[keys] + 1]]
+    by_record = code.reshape(n, _FIELDS)
+    if (by_record == by_record[0]).all():  # one key order in every record (as every writer has it): columns
+        of_code = {c: keys.reshape(n, _FIELDS)[:, o] for o, c in enumerate(by_record[0].tolist())}
+    else:
+        of_code = {c: keys[code == c] for c in range(1, _ATTRIBUTE + 1)}
+    window = as_strided(a, shape=(max(a.size - 32, 0), 32), strides=(1, 1))  # window[p] = a[p:p + 32]
+    out: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    for k, name in enumerate((*TOKEN_FIELDS, "attribute")):
+        mine = of_code.get(k + 1)
+        if mine is None or mine.size != n or mine[-1] + 1 >= start.size:
             return None
-        out[some] = tok
+        value = _skip_space(a, after[mine] + 1)  # where the value begins
+        if name == "attribute":  # '[' then ']' (none) or the one token's string
+            if not (a[value] == _LBRACKET).all():
+                return None
+            value = _skip_space(a, value + 1)
+            has = a[value] != _RBRACKET
+            mine, value = mine[has], value[has]
+        string = mine + 1  # the string after the key: its value, if the value is a string
+        if not (start[string] == value).all():
+            return None
+        size = end[string] - value - 1
+        if name != "attribute":
+            has = size == 32
+            if not (has | ((size == 0) & (name in ("prev", "next")))).all():
+                return None
+            value = value[has]
+        elif not (size == 32).all() or not (a[_skip_space(a, end[string] + 1)] == _RBRACKET).all():
+            return None  # not a token, or more than one attribute
+        digits = window[value + 1]  # K, 32
+        nib = _NIBBLE[digits]
+        if not (nib < 16).all():
+            return None
+        out[name] = (_packed(nib), digits, has)
     return out
 
 
-def _attribute_tokens(raws: list) -> np.ndarray | None:
-    """Raw `attribute_tokens` lists of zero or one token -> 'S32' (b"" for none); None for anything else.
-
-    Grouped by the length of the raw text (a file formats all its lists alike), each group checked as a 2-D
-    byte array: '[' ... ']', 2 or 36 non-blank bytes, no quote or two 33 apart around 32 hex digits."""
-    n = len(raws)
-    lens = np.fromiter(map(len, raws), dtype=np.int64, count=n)
-    out = np.zeros(n, dtype="S32")
-    for length in np.unique(lens).tolist():
-        sel = lens == length
-        rows = np.frombuffer(b"".join(compress(raws, sel.tolist())), dtype=np.uint8).reshape(-1, length)
-        if not ((rows[:, 0] == _LBRACKET).all() and (rows[:, -1] == _RBRACKET).all()):
-            return None
-        solid = (~_SPACE[rows]).sum(axis=1)
-        quote = rows == _QUOTE
-        count = quote.sum(axis=1)
-        if ((solid == 2) & (count == 0)).all():
-            continue  # "[]" (with any blanks inside)
-        if not ((solid == 36) & (count == 2)).all():
-            return None
-        first = quote.argmax(axis=1)
-        if not (rows[np.arange(rows.shape[0]), first + 33] == _QUOTE).all():
-            return None
-        digits = rows[np.arange(rows.shape[0])[:, None], first[:, None] + 1 + np.arange(32)]
-        if not _HEX[digits].all():
-            return None
-        out[sel] = np.ascontiguousarray(digits).view("S32").reshape(-1)
-    return out
+def _packed(nib: np.ndarray) -> np.ndarray:
+    """(K, 32) nibbles -> the (K, 2) uint64 `hex_keys`."""
+    packed = np.ascontiguousarray((nib[:, 0::2] << 4) | nib[:, 1::2])  # K, 16: the token's 16 bytes
+    return packed.view(">u8").astype(np.uint64).reshape(-1, 2)

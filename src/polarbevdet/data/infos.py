@@ -12,6 +12,7 @@ workers, and nothing is unpickled (`allow_pickle=False` throughout). `InfoSet[i]
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import zipfile
@@ -43,26 +44,88 @@ def save_infos(path: str | os.PathLike, samples: Sequence[SampleRecord] | InfoCo
                meta: dict[str, Any] | None = None) -> Path:
     """Write `samples` (records, or their columns: `info_columns.InfoColumns`) to the info file `path`
     (atomically). `meta` (JSON-able) is kept in the index."""
-    from polarbevdet import __version__
-
     if isinstance(samples, InfoColumns):
         columns = samples
     else:
         with gc_paused():
             columns = columns_from_records(samples)
-    arrays, vocab = dict(columns.arrays), columns.vocab
-    index = {
-        "format": INFO_FORMAT, "schema_version": SCHEMA_VERSION, "writer": f"polarbevdet {__version__}",
-        "num_samples": columns.num_samples, "num_boxes": columns.num_boxes,
-        "classes": list(DETECTION_CLASSES), "camera_channels": list(CAMERA_CHANNELS), "vocab": vocab,
-        "meta": meta or {},
-    }
-    arrays[INDEX_MEMBER] = np.frombuffer(json.dumps(index, allow_nan=False).encode("utf-8"), dtype=np.uint8)
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)  # stored (uncompressed) members, memory-mappable
-    return path
+    writer = InfoWriter(path, background=False)
+    try:
+        writer.add(columns.arrays)
+    except BaseException:
+        writer.abort()
+        raise
+    return writer.finish(columns, meta=meta)
+
+
+class InfoWriter:
+    """An info file written member by member, by a background thread with `background=True`: file writes release
+    the GIL, so `prepare-data` writes the columns it has while it computes the next ones. The file appears (atomic
+    rename) at `finish`, with the index member last; `abort` leaves nothing. Members are stored (uncompressed, as
+    `np.savez` stores them) in the order they are added; readers find them by name."""
+
+    def __init__(self, path: str | os.PathLike, *, background: bool = True) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.path = Path(path)
+        self._stack = contextlib.ExitStack()
+        tmp = self._stack.enter_context(atomic_path(self.path))
+        self._zip = self._stack.enter_context(zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED,
+                                                              allowZip64=True))
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="info-writer") if background else None
+        self._pending: list[Any] = []
+
+    def add(self, arrays: dict[str, np.ndarray]) -> None:
+        """Queue these members (written in this order, after the ones queued before)."""
+        for name, array in arrays.items():
+            if self._pool is None:
+                self._write(name, array)
+            else:
+                self._pending.append(self._pool.submit(self._write, name, array))
+
+    def _write(self, name: str, array: np.ndarray) -> None:
+        """One `.npy` member, as `np.lib.format.write_array` writes it (format 1.0 header, C order), from the
+        array's own buffer (no copy: the thread holds the GIL only between the writes)."""
+        a = np.ascontiguousarray(array)
+        if a.dtype.hasobject:
+            raise ValueError(f"info column {name}: object arrays are not storable")
+        member = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))  # as np.savez: no time stamp
+        member.compress_type = zipfile.ZIP_STORED
+        with self._zip.open(member, "w", force_zip64=True) as f:
+            np.lib.format.write_array_header_1_0(f, np.lib.format.header_data_from_array_1_0(a))
+            if a.size:
+                f.write(memoryview(a).cast("B"))
+
+    def _drain(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            for job in self._pending:
+                job.result()  # re-raises what failed in the thread
+
+    def finish(self, columns: InfoColumns, *, meta: dict[str, Any] | None = None) -> Path:
+        """Add the index of `columns` (counts, vocabularies, `meta`) and publish the file."""
+        from polarbevdet import __version__
+
+        index = {
+            "format": INFO_FORMAT, "schema_version": SCHEMA_VERSION, "writer": f"polarbevdet {__version__}",
+            "num_samples": columns.num_samples, "num_boxes": columns.num_boxes,
+            "classes": list(DETECTION_CLASSES), "camera_channels": list(CAMERA_CHANNELS), "vocab": columns.vocab,
+            "meta": meta or {},
+        }
+        try:
+            self._drain()
+            self._write(INDEX_MEMBER, np.frombuffer(json.dumps(index, allow_nan=False).encode("utf-8"), dtype=np.uint8))
+        except BaseException:
+            self.abort()
+            raise
+        self._stack.close()  # closes the zip, then renames it into place
+        return self.path
+
+    def abort(self) -> None:
+        """Stop writing and delete the partial file."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+        self._stack.__exit__(RuntimeError, RuntimeError("info file aborted"), None)
 
 
 # -- reading ---------------------------------------------------------------------------------------------

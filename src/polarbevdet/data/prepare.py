@@ -23,16 +23,17 @@ import numpy as np
 
 from polarbevdet.data.annotation_columns import AnnotationColumnsLoader
 from polarbevdet.data.classes import DETECTION_CLASSES, TABLE_NAMES
-from polarbevdet.data.info_columns import InfoColumns, decode
-from polarbevdet.data.infos import info_path, save_infos
+from polarbevdet.data.info_columns import InfoColumns
+from polarbevdet.data.infos import InfoWriter, info_path
 from polarbevdet.data.records import SampleRecord
-from polarbevdet.data.samples import load_sample_columns
+from polarbevdet.data.samples import gt_arrays, sample_arrays
+from polarbevdet.data.tables import gc_paused
 from polarbevdet.data.splits import resolve_split_scenes
 from polarbevdet.data.tables import NuScenesTables
 from polarbevdet.errors import UserError
 from polarbevdet.utils.atomic import write_json_atomic
 from polarbevdet.utils.outdir import OutputFolder
-from polarbevdet.utils.progress import ProgressSteps, progress
+from polarbevdet.utils.progress import ProgressSteps
 
 
 def count_boxes(samples: Sequence[SampleRecord] | InfoColumns) -> dict[str, int]:
@@ -76,6 +77,11 @@ def prepare_data(
     sensor-file check (GT, poses and calibration only; cameras may then be absent from the tables).
     """
     folder = OutputFolder(out, command="prepare-data", inputs=[p for p in (dataroot, split_file) if p is not None])
+    return _prepare(folder, dataroot, version, splits, split_file, tables_only)
+
+
+def _prepare(folder: OutputFolder, dataroot: str | os.PathLike, version: str, splits: Sequence[str] | str | None,
+             split_file: str | os.PathLike | None, tables_only: bool) -> dict[str, Any]:
     tables = NuScenesTables(dataroot, version)
     # The GT columns of the largest table come from a forked child (or in-process) while the parent reads
     # the other tables; None -> the general path reads sample_annotation itself (and names any problem).
@@ -91,30 +97,39 @@ def prepare_data(
     seen: set[str] = set()
     for scenes in split_scenes.values():
         union.extend(s for s in scenes if not (s in seen or seen.add(s)))
+    summary: dict[str, Any] = {"splits": {}}
+    dataroot_abs = str(Path(tables.dataroot).resolve())
     try:
-        columns = load_sample_columns(tables.dataroot, version, scenes=union, check_files=not tables_only,
-                                      tables=tables, annotations=lambda: loader.result(tables))
+        with gc_paused(), ProgressSteps(total=4 + len(split_scenes), description="building samples (stages)") as bar:
+            base = sample_arrays(tables, union, check_files=not tables_only, bar=bar)
+            tables.release("sample_data", "ego_pose")  # the largest tables: their memory serves what follows
+            parts = {name: base.subset([i for i, sc in enumerate(base.scene_names) if sc in set(scenes)])
+                     for name, scenes in split_scenes.items()}
+            if not any(part.tokens for part in parts.values()):
+                raise UserError(f"every requested split is empty ({', '.join(parts)}): no key frame of their scenes "
+                                f"in {dataroot_abs} ({version}); nothing written")
+            with folder as tmp:
+                # each info file is written by a thread, its per-sample columns while the GT is still being built
+                writers = {name: InfoWriter(info_path(tmp, name)) for name in parts}
+                try:
+                    for name, part in parts.items():
+                        writers[name].add(part.arrays)
+                    columns = loader.result(tables)  # the GT last: the child may still be decoding sample_annotation
+                    for name, part in parts.items():
+                        box_arrays, vocab = gt_arrays(tables, part.tokens, part.key_pose, columns)
+                        writers[name].add(box_arrays)
+                        split = InfoColumns({**part.arrays, **box_arrays}, vocab)
+                        meta = {"split": name, "version": version, "dataroot": dataroot_abs,
+                                "scenes": list(split_scenes[name]), "tables_only": bool(tables_only)}
+                        writers.pop(name).finish(split, meta=meta)
+                        summary["splits"][name] = {"samples": split.num_samples, "boxes": count_boxes(split)}
+                        bar.advance()
+                finally:
+                    for writer in writers.values():
+                        writer.abort()
+                write_json_atomic(tmp / "summary.json", summary)
     finally:
         loader.cancel()
-    scene_of = decode(columns.arrays["scene_name"])  # sample-table order, as the devkit
-    dataroot_abs = str(Path(tables.dataroot).resolve())
-    del tables  # the parsed tables (GBs on trainval) are not needed for writing
-
-    records: dict[str, InfoColumns] = {}
-    for name, scenes in split_scenes.items():
-        wanted = set(scenes)
-        records[name] = columns.subset([i for i, sc in enumerate(scene_of) if sc in wanted])
-    if not any(c.num_samples for c in records.values()):
-        raise UserError(f"every requested split is empty ({', '.join(records)}): no key frame of their scenes in "
-                        f"{dataroot_abs} ({version}); nothing written")
-    summary: dict[str, Any] = {"splits": {}}
-    with folder as tmp:
-        for name in progress(list(split_scenes), description="writing info files"):
-            meta = {"split": name, "version": version, "dataroot": dataroot_abs,
-                    "scenes": list(split_scenes[name]), "tables_only": bool(tables_only)}
-            save_infos(info_path(tmp, name), records[name], meta=meta)
-            summary["splits"][name] = {"samples": records[name].num_samples, "boxes": count_boxes(records[name])}
-        write_json_atomic(tmp / "summary.json", summary)
     return summary
 
 

@@ -40,7 +40,7 @@ from polarbevdet.data.info_columns import (NUM_CAMERAS, CodedAnnotations, InfoCo
 from polarbevdet.data.records import SampleRecord
 from polarbevdet.data.tables import NuScenesTables, check_relative_name, gc_paused, is_plain_relative
 from polarbevdet.errors import UserError
-from polarbevdet.geometry.transforms import quat_to_matrix
+from polarbevdet.geometry.transforms import quat_to_matrix, quat_x_axis
 from polarbevdet.utils.progress import ProgressSteps
 
 SENSOR_SLOTS: tuple[str, ...] = (LIDAR_CHANNEL, *CAMERA_CHANNELS)  # slot 0 = lidar, 1..6 = cameras
@@ -170,8 +170,8 @@ def _select(tables: NuScenesTables, scenes: Sequence[str] | None) -> _Selection:
     return _Selection(sample_recs, scene_names, picked)
 
 
-def _gt_columns(tables: NuScenesTables, tokens: list[str], key_global_T_ego: np.ndarray,
-                columns: "AnnotationColumns | None" = None) -> tuple[dict[str, np.ndarray], dict[str, list[str]]]:
+def gt_arrays(tables: NuScenesTables, tokens: list[str], key_global_T_ego: np.ndarray,
+              columns: "AnnotationColumns | None" = None) -> tuple[dict[str, np.ndarray], dict[str, list[str]]]:
     """The `box_*` info columns of the samples `tokens` (GT in each key-frame ego frame, vectorised over all
     boxes) and the attribute / visibility vocabularies."""
     # sample-major; `tokens` are unique, so the samples are `tokens`
@@ -190,7 +190,7 @@ def _gt_columns(tables: NuScenesTables, tokens: list[str], key_global_T_ego: np.
     box_sample = np.repeat(np.arange(len(tokens)), counts)  # M
     r_t = np.swapaxes(key_global_T_ego[:, :3, :3], 1, 2)[box_sample]  # M, 3, 3  ego_R_global
     center_ego = np.einsum("mij,mj->mi", r_t, trans - key_global_T_ego[box_sample, :3, 3])  # M, 3
-    x_axis = quat_to_matrix(rot)[:, :, 0] if len(rot) else np.zeros((0, 3))  # M, 3  box +x in global
+    x_axis = quat_x_axis(rot) if len(rot) else np.zeros((0, 3))  # M, 3  box +x in global
     x_ego = np.einsum("mij,mj->mi", r_t, x_axis)  # M, 3
     vel3 = np.concatenate([vel, np.zeros((len(vel), 1))], axis=1)  # M, 3
     arrays = {
@@ -281,13 +281,35 @@ def load_sample_columns(
     """The samples of `load_samples` as info columns (docs/info_format.md), without building any record."""
     with gc_paused(), ProgressSteps(total=5, description="building samples (stages)") as bar:
         # millions of acyclic records: the cyclic collector would only rescan them
-        return _sample_columns(dataroot, version, scenes, check_files, tables, bar, annotations)
+        if tables is None:
+            tables = NuScenesTables(dataroot, version)
+        base = sample_arrays(tables, scenes, check_files=check_files, bar=bar)
+        columns = annotations() if callable(annotations) else annotations
+        box_arrays, vocab = gt_arrays(tables, base.tokens, base.key_pose, columns)
+        bar.advance()
+        return InfoColumns({**base.arrays, **box_arrays}, vocab)
 
 
-def _sample_columns(dataroot, version, scenes, check_files, tables, bar: ProgressSteps,
-                    annotations=None) -> InfoColumns:
-    if tables is None:
-        tables = NuScenesTables(dataroot, version)
+@dataclass
+class SampleArrays:
+    """The per-sample info columns (all but `box_*`) of the chosen samples, with what their GT needs."""
+
+    arrays: dict[str, np.ndarray]  # SCHEMA name -> (S, ...)
+    tokens: list[str]  # S sample tokens, sample-table order
+    scene_names: list[str]  # S
+    key_pose: np.ndarray  # S, 4, 4  global_T_ego of each sample's LIDAR_TOP record
+
+    def subset(self, rows: Sequence[int]) -> "SampleArrays":
+        idx = np.asarray(rows, dtype=np.int64)
+        return SampleArrays({k: v[idx] for k, v in self.arrays.items()}, [self.tokens[i] for i in rows],
+                            [self.scene_names[i] for i in rows], self.key_pose[idx])
+
+
+def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check_files: bool,
+                  bar: ProgressSteps | None = None) -> SampleArrays:
+    """The per-sample columns of the key frames of `scenes` (all if None), sample-table order (4 `bar` steps).
+    Only tables sample, scene, sensor, calibrated_sensor, sample_data and ego_pose are read."""
+    bar = bar or ProgressSteps(total=0)  # not entered: advancing it does nothing
     root = tables.dataroot
     sel = _select(tables, scenes)
     bar.advance()
@@ -394,9 +416,4 @@ def _sample_columns(dataroot, version, scenes, check_files, tables, bar: Progres
             height=np.array(heights, dtype=np.int32)[cam_k]),
     }
     bar.advance()
-    # the GT last: a prepare-data child may still be decoding sample_annotation until here
-    columns = annotations() if callable(annotations) else annotations
-    box_arrays, vocab = _gt_columns(tables, tokens, key_pose, columns)
-    arrays.update(box_arrays)
-    bar.advance()
-    return InfoColumns(arrays, vocab)
+    return SampleArrays(arrays, tokens, list(sel.scene_names), key_pose.reshape(n, 4, 4))

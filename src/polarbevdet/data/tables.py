@@ -148,6 +148,13 @@ class NuScenesTables:
             self._index[name] = idx
         return self._index[name]
 
+    def release(self, *names: str) -> None:
+        """Drop the parsed records and index of these tables (their memory serves what follows); a later use
+        parses them again."""
+        for n in names:
+            self._tables.pop(n, None)
+            self._index.pop(n, None)
+
     def load(self, names: Iterable[str] = TABLE_NAMES) -> "NuScenesTables":
         """Parse and index the given tables now (all 13 by default)."""
         for n in names:

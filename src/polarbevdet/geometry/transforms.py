@@ -28,6 +28,15 @@ def quat_to_matrix(q_wxyz: ArrayLike) -> np.ndarray:
     return r.reshape(q.shape[:-1] + (3, 3))
 
 
+def quat_x_axis(q_wxyz: ArrayLike) -> np.ndarray:
+    """The first column of `quat_to_matrix` (the rotated +x axis), without the other eight entries.
+    q: (..., 4) w, x, y, z -> (..., 3). Normalises q."""
+    q = np.asarray(q_wxyz, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], axis=-1)
+
+
 def matrix_to_quat(r: ArrayLike) -> np.ndarray:
     """Quaternion (w, x, y, z) with w >= 0 of rotation matrix(es) (..., 3, 3) -> (..., 4)."""
     r = np.asarray(r, dtype=np.float64)
