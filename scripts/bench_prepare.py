@@ -176,11 +176,12 @@ def timed(owner, name, label):
         phases[label] = [old[0] + time.perf_counter() - w, old[1] + time.process_time() - c]
         return out
     setattr(owner, name, wrapper)
-timed(P, "load_tables_with_progress", "parent: the other 12 tables (msgspec under the schema)")
+timed(P.KeyFrameTables, "read", "parent: sample_data + ego_pose as typed records (msgspec)")
+timed(P, "load_tables_with_progress", "parent: the other 10 tables as dicts (msgspec under the schema)")
 timed(AC.AnnotationColumnsLoader, "result", "parent: its chunks of sample_annotation + joins (waits for the child)")
 timed(P, "sample_arrays", "parent: per-sample columns (cameras, poses)")
 timed(P, "gt_arrays", "parent: GT columns of each split (boxes in ego)")
-timed(P, "save_infos", "parent: save_infos (columns as they are)")
+timed(P.InfoWriter, "finish", "parent: finishing the info files (waits for their writer threads)")
 summary = P.prepare_data(sys.argv[1], sys.argv[2], sys.argv[3], splits="train,val", tables_only=True)
 w2, c2 = time.perf_counter(), time.process_time()
 kids = resource.getrusage(resource.RUSAGE_CHILDREN)  # the forked GT-columns child: its CPU counts too
@@ -236,7 +237,12 @@ def main() -> None:
     ap.add_argument("--samples-per-scene", type=int, default=40)
     ap.add_argument("--generator", choices=["auto", "synthetic", "builtin"], default="auto")
     ap.add_argument("--devkit-python", default=os.environ.get("POLARBEV_DEVKIT_PYTHON", "/tmp/devkit-venv/bin/python"))
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="runs of ours and of the devkit, alternating; the table shows the median run of each (on the "
+                         "2-core VM the memory state of the machine moves single runs by about 20 %%)")
     args = ap.parse_args()
+    if args.repeats < 1:
+        raise SystemExit("--repeats: expected >= 1")
 
     from rich.console import Console
     from rich.table import Table
@@ -259,20 +265,25 @@ def main() -> None:
     console.print(f"dataroot {args.root} ({version}, generator {gen}): {size:,.0f} MiB of tables")
 
     out = args.root.parent / (args.root.name + "-out")
-    ours = run_json(sys.executable, OURS, str(args.root), version, str(out))
+    has_devkit = Path(args.devkit_python).exists()
+    ours_runs, devkit_runs = [], []
+    for _ in range(args.repeats):  # alternating, so that both see the same states of the machine
+        ours_runs.append(run_json(sys.executable, OURS, str(args.root), version, str(out)))
+        if has_devkit:
+            devkit_runs.append(run_json(args.devkit_python, DEVKIT, str(args.root), version))
+    ours = _median_run(ours_runs)
+    devkit = _median_run(devkit_runs) if devkit_runs else None
     parse = run_json(sys.executable, PARSE, str(args.root), version)
     biggest = max(ours["samples"], key=ours["samples"].get)
     load = run_json(sys.executable, LOAD, str(out / f"infos_{biggest}.npz"))
-    devkit = None
-    if Path(args.devkit_python).exists():
-        devkit = run_json(args.devkit_python, DEVKIT, str(args.root), version)
 
     table = Table(title=f"prepare-data benchmark ({args.scenes} scenes x {args.samples_per_scene} samples, "
                         f"{ours['boxes']:,} GT boxes with points; wall and CPU seconds, imports excluded)")
     for col in ("step", "wall s", "CPU s", "peak RSS MiB", "note"):
         table.add_column(col, justify="left" if col in ("step", "note") else "right")
-    table.add_row("ours: prepare_data, all of it", f"{ours['seconds']:.1f}", f"{ours['cpu_s']:.1f}",
-                  f"{ours['rss_mib']:,.0f}", ", ".join(f"{k} {v:,}" for k, v in ours["samples"].items()))
+    table.add_row(f"ours: prepare_data, all of it (median of {len(ours_runs)})", f"{ours['seconds']:.1f}",
+                  f"{ours['cpu_s']:.1f}", f"{ours['rss_mib']:,.0f}",
+                  ", ".join(f"{k} {v:,}" for k, v in ours["samples"].items()) + "; runs " + _walls(ours_runs))
     if ours.get("child_cpu_s"):
         table.add_row("  of which: forked child (chunks of sample_annotation)", "", f"{ours['child_cpu_s']:.1f}",
                       f"{ours['child_rss_mib']:,.0f}", "in parallel with the parent; CPU included above")
@@ -285,8 +296,9 @@ def main() -> None:
     table.add_row(f"ours: rebuild {load['records']:,} SampleRecords", f"{load['records_s']:.2f}", "", "",
                   f"{load['records'] / max(load['records_s'], 1e-9):,.0f} records/s")
     if devkit:
-        table.add_row("nuscenes-devkit: NuScenes() load alone", f"{devkit['seconds']:.1f}", f"{devkit['cpu_s']:.1f}",
-                      f"{devkit['rss_mib']:,.0f}", f"{devkit['samples']:,} samples, {devkit['annotations']:,} annotations")
+        table.add_row(f"nuscenes-devkit: NuScenes() load alone (median of {len(devkit_runs)})", f"{devkit['seconds']:.1f}",
+                      f"{devkit['cpu_s']:.1f}", f"{devkit['rss_mib']:,.0f}",
+                      f"{devkit['samples']:,} samples, {devkit['annotations']:,} annotations; runs {_walls(devkit_runs)}")
     console.print(table)
     if devkit:
         for what, key in (("wall", "seconds"), ("CPU", "cpu_s")):
@@ -296,6 +308,15 @@ def main() -> None:
                           f"({verdict} the >= 3x target)")
     else:
         console.print(f"nuscenes-devkit not found at {args.devkit_python}: no baseline (set POLARBEV_DEVKIT_PYTHON)")
+
+
+def _median_run(runs: list[dict]) -> dict:
+    """The run with the median wall time (the lower middle one of an even count)."""
+    return sorted(runs, key=lambda r: r["seconds"])[(len(runs) - 1) // 2]
+
+
+def _walls(runs: list[dict]) -> str:
+    return " / ".join(f"{r['seconds']:.1f}" for r in runs) + " s"
 
 
 def _has_orjson() -> bool:

@@ -123,3 +123,17 @@ def test_symlinked_sensor_folders_inside_the_dataroot_are_fine(real_a, tmp_path)
     (root / "samples").symlink_to(real_a / "samples", target_is_directory=True)
     (rec,) = load_samples(root, "v1.0-mini")
     assert (root / rec.cameras[0].image_path).is_file()
+
+
+def test_all_plain_relative_agrees_with_the_one_by_one_test():
+    import itertools
+
+    from polarbevdet.data.tables import all_plain_relative, is_plain_relative
+
+    good = "samples/CAM_FRONT/n015-2018__CAM_FRONT__1532402927612460.jpg"
+    variants = ["", ".", "./a", "../a", "/abs", "\\win", "a\\b", "a/", "a/./b", "a//b", "a/.hidden", "C:x", "a:b",
+                "x\x00", "a\nb", "\n", "ab:", 5, None, good, "sweeps/LIDAR_TOP/a.pcd.bin"]
+    for combo in itertools.chain(([v] for v in variants), ([good, v] for v in variants), ([v, good] for v in variants),
+                                 ([good, v, good] for v in variants)):
+        assert all_plain_relative(combo) == all(map(is_plain_relative, combo)), combo
+    assert all_plain_relative([]) and all_plain_relative([good] * 1000)

@@ -270,14 +270,16 @@ def _child(w: int, tables: NuScenesTables, data: Any, bounds: list[int], queue_f
             try:
                 with gc_paused():
                     join = AnnotationJoin.from_tables(tables)  # its own parse of the four small tables
+                # first message: the join, for the parent's own chunks (it need not build it again)
+                send_message(f, header={"join": join is not None}, columns=join.to_columns() if join else None,
+                             shared=shared)
+                f.flush()  # the parent may be waiting for it
                 while join is not None and (j := _take(queue_fd)) is not None:
                     with gc_paused():
                         part = _decode_joined(join, chunk(data, bounds, j))
                     send_message(f, header={"chunk": j, "ok": part is not None}, columns=part, shared=shared)
                     if part is None:
                         break
-                if join is None:
-                    send_message(f, header={"chunk": -1, "ok": False})
                 send_message(f, header={"done": True})
             except BaseException:
                 send_message(f, header={"error": traceback.format_exc()})
@@ -320,40 +322,45 @@ class AnnotationColumnsLoader:
         with gc_paused():
             if self._pid is None:
                 return _in_process(tables, data, self._bounds)
-            join = AnnotationJoin.from_tables(tables)
-            if join is None:
-                self.cancel()
-                return None
             pid, self._pid = self._pid, None
-            return self._together(join, data, pid)
+            return self._together(data, pid)
 
-    def _together(self, join: AnnotationJoin, data: Any, pid: int) -> AnnotationColumns | None:
+    def _together(self, data: Any, pid: int) -> AnnotationColumns | None:
         got: dict[int, dict[str, Any] | None] = {}
-        ok, finished = True, False
+        ok, finished, join = True, False, None
         try:
-            while ok and (j := _take(self._queue)) is not None:
-                got[j] = _decode_joined(join, chunk(data, self._bounds, j))
-                ok = got[j] is not None
             with os.fdopen(self._r, "rb") as f:
+                header, columns = self._receive(f)
+                if header.get("join"):  # the child's join (its first message), for our own chunks
+                    join = AnnotationJoin.from_columns(columns)
+                    while ok and (j := _take(self._queue)) is not None:
+                        got[j] = _decode_joined(join, chunk(data, self._bounds, j))
+                        ok = got[j] is not None
+                else:
+                    ok = False
                 while ok:
-                    header, columns = receive_message(f, "annotation columns", shared=self._shared)
-                    if "error" in header:
-                        raise RuntimeError("annotation columns failed in a child process:\n" + header["error"])
+                    header, columns = self._receive(f)
                     if header.get("done"):
                         break
                     got[header["chunk"]], ok = columns, header["ok"]
-            finished = True
+            finished = ok  # else the child is not needed any more (and may be blocked on a full pipe)
         finally:
             os.close(self._queue)
             if finished:
                 os.waitpid(pid, 0)
-            else:  # stopped early: the child may be blocked on the pipe
-                kill_child(pid, self._r)
-        if not ok or len(got) != len(self._bounds) - 1:
+            else:  # stopped early: the child may be blocked on the pipe (closed by the `with` above)
+                kill_child(pid, None)
+        if not ok or join is None or len(got) != len(self._bounds) - 1:
             return None
         columns = build_columns(join, [got[j] for j in range(len(got))])
         self._shared = None  # the child's arrays were copied into the columns
         return columns
+
+    def _receive(self, f) -> tuple[dict, dict]:
+        header, columns = receive_message(f, "annotation columns", shared=self._shared)
+        if "error" in header:
+            raise RuntimeError("annotation columns failed in a child process:\n" + header["error"])
+        return header, columns
 
     def cancel(self) -> None:
         """Stop the child if it is still running (the parent failed, or no longer needs it)."""

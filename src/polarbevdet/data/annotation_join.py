@@ -58,6 +58,13 @@ class KeyIndex:
         return np.repeat(self.find(q[starts]), np.diff(np.append(starts, len(q))))
 
 
+def _keys_of(index: KeyIndex) -> np.ndarray:
+    """The (N, 2) keys of `index` in their original order."""
+    keys = np.empty((len(index.order), 2), dtype=np.uint64)
+    keys[index.order, 0], keys[index.order, 1] = index.hi, index.lo
+    return keys
+
+
 def hex_tokens(strings: list[Any]) -> np.ndarray | None:
     """Table tokens as 'S32' if every one is a string of 32 lowercase hex digits, else None."""
     if not all(type(s) is str for s in strings):
@@ -108,6 +115,18 @@ class AnnotationJoin:
                    instances=KeyIndex(hex_keys(inst_tokens)),
                    instance_label=np.array([code[c] for c in inst_class.values()], dtype=np.int64),
                    attributes=KeyIndex(hex_keys(attr_tokens)), attribute_names=list(attr_names.values()))
+
+    def to_columns(self) -> dict[str, Any]:
+        """The join as named arrays and strings (the wire format of `utils.forked`; `from_columns` inverts it)."""
+        return {"sample_keys": _keys_of(self.samples), "sample_timestamp": self.sample_timestamp,
+                "instance_keys": _keys_of(self.instances), "instance_label": self.instance_label,
+                "attribute_keys": _keys_of(self.attributes), "attribute_names": list(self.attribute_names)}
+
+    @classmethod
+    def from_columns(cls, c: dict[str, Any]) -> "AnnotationJoin":
+        return cls(samples=KeyIndex(c["sample_keys"]), sample_timestamp=np.asarray(c["sample_timestamp"]),
+                   instances=KeyIndex(c["instance_keys"]), instance_label=np.asarray(c["instance_label"]),
+                   attributes=KeyIndex(c["attribute_keys"]), attribute_names=list(c["attribute_names"]))
 
     def apply(self, part: dict[str, Any]) -> dict[str, Any] | None:
         """A decoded chunk (`annotation_parse.decode_part`) joined: `sample_row` (int64, into table sample), `label`

@@ -25,6 +25,7 @@ from polarbevdet.data.annotation_columns import AnnotationColumnsLoader
 from polarbevdet.data.classes import DETECTION_CLASSES, TABLE_NAMES
 from polarbevdet.data.info_columns import InfoColumns
 from polarbevdet.data.infos import InfoWriter, info_path
+from polarbevdet.data.key_frames import KeyFrameTables
 from polarbevdet.data.records import SampleRecord
 from polarbevdet.data.samples import gt_arrays, sample_arrays
 from polarbevdet.data.tables import gc_paused
@@ -87,7 +88,8 @@ def _prepare(folder: OutputFolder, dataroot: str | os.PathLike, version: str, sp
     # the other tables; None -> the general path reads sample_annotation itself (and names any problem).
     loader = AnnotationColumnsLoader(dataroot, version)
     try:
-        load_tables_with_progress(tables, skip=("sample_annotation",))
+        fast = KeyFrameTables.read(tables.table_dir)  # None: the dict tables (and their one-line errors) decide
+        load_tables_with_progress(tables, skip=("sample_annotation",) + (("sample_data", "ego_pose") if fast else ()))
         split_scenes = resolve_split_scenes(splits, split_file=split_file, version=version, tables=tables)
     except BaseException:
         loader.cancel()
@@ -101,8 +103,10 @@ def _prepare(folder: OutputFolder, dataroot: str | os.PathLike, version: str, sp
     dataroot_abs = str(Path(tables.dataroot).resolve())
     try:
         with gc_paused(), ProgressSteps(total=4 + len(split_scenes), description="building samples (stages)") as bar:
-            base = sample_arrays(tables, union, check_files=not tables_only, bar=bar)
+            base = sample_arrays(tables, union, check_files=not tables_only, bar=bar,
+                                 fast=fast.key_frames if fast else None)
             tables.release("sample_data", "ego_pose")  # the largest tables: their memory serves what follows
+            fast = None
             parts = {name: base.subset([i for i, sc in enumerate(base.scene_names) if sc in set(scenes)])
                      for name, scenes in split_scenes.items()}
             if not any(part.tokens for part in parts.values()):

@@ -38,14 +38,14 @@ from polarbevdet.data.classes import CAMERA_CHANNELS, LIDAR_CHANNEL
 from polarbevdet.data.info_columns import (NUM_CAMERAS, CodedAnnotations, InfoColumns, RecordBuilder, bytes_array,
                                           scatter_cameras)
 from polarbevdet.data.records import SampleRecord
-from polarbevdet.data.tables import NuScenesTables, check_relative_name, gc_paused, is_plain_relative
+from polarbevdet.data.tables import NuScenesTables, all_plain_relative, check_relative_name, gc_paused
 from polarbevdet.errors import UserError
 from polarbevdet.geometry.transforms import quat_to_matrix, quat_x_axis
 from polarbevdet.utils.progress import ProgressSteps
 
 SENSOR_SLOTS: tuple[str, ...] = (LIDAR_CHANNEL, *CAMERA_CHANNELS)  # slot 0 = lidar, 1..6 = cameras
 _SLOT = {ch: i for i, ch in enumerate(SENSOR_SLOTS)}
-_NUM_SLOTS = len(SENSOR_SLOTS)
+NUM_SLOTS = len(SENSOR_SLOTS)
 MAX_MISSING_LISTED = 5
 
 
@@ -92,14 +92,16 @@ def _transforms(rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class _Selection:
+class Selection:
     sample_recs: list[dict]  # S sample records in table order
     scene_names: list[str]  # S
-    picked: list[dict | None]  # S * 7 key-frame sample_data records (slot order of SENSOR_SLOTS)
+    row_of: dict[str, int]  # sample token -> row among sample_recs
+    sample_index: dict[str, int]  # every sample token -> its position in table sample
+    cs_slot: dict[str, int | None]  # calibrated_sensor token -> slot (None: radar and other channels)
 
 
-def _select(tables: NuScenesTables, scenes: Sequence[str] | None) -> _Selection:
-    for name in ("scene", "sample", "sensor", "calibrated_sensor", "sample_data", "ego_pose"):
+def _select(tables: NuScenesTables, scenes: Sequence[str] | None) -> Selection:
+    for name in ("scene", "sample", "sensor", "calibrated_sensor"):
         tables.index(name)  # every record a dict with a unique token (free when prepare-data indexed them)
     scene_tab = tables.table("scene")
     name_of: dict[str, str] = {s["token"]: tables.field("scene", s, "name") for s in scene_tab}
@@ -143,7 +145,15 @@ def _select(tables: NuScenesTables, scenes: Sequence[str] | None) -> _Selection:
         cs_slot[cs["token"]] = _SLOT.get(channel) if type(channel) is str else None
 
     row_of = {rec["token"]: i for i, rec in enumerate(sample_recs)}
-    picked: list[dict | None] = [None] * (len(sample_recs) * _NUM_SLOTS)
+    return Selection(sample_recs, scene_names, row_of, sample_index, cs_slot)
+
+
+def _picked(tables: NuScenesTables, sel: Selection) -> list[dict | None]:
+    """The S * 7 key-frame sample_data records of the selected samples (slot order of SENSOR_SLOTS)."""
+    for name in ("sample_data", "ego_pose"):
+        tables.index(name)  # every record a dict with a unique token
+    row_of, sample_index, cs_slot = sel.row_of, sel.sample_index, sel.cs_slot
+    picked: list[dict | None] = [None] * (len(sel.sample_recs) * NUM_SLOTS)
     for sd in tables.table("sample_data"):
         try:
             if not sd["is_key_frame"]:
@@ -166,8 +176,67 @@ def _select(tables: NuScenesTables, scenes: Sequence[str] | None) -> _Selection:
         if slot == -1:
             tables.follow("sample_data", sd, "calibrated_sensor_token", "calibrated_sensor")
         if slot is not None:
-            picked[row * _NUM_SLOTS + slot] = sd  # last key frame of a channel wins, as in the devkit
-    return _Selection(sample_recs, scene_names, picked)
+            picked[row * NUM_SLOTS + slot] = sd  # last key frame of a channel wins, as in the devkit
+    return picked
+
+
+@dataclass
+class KeyFrames:
+    """The key-frame sample_data records of the selected samples (one per sample and sensor slot, row-major) with
+    their calibration and the ego pose at their own timestamp; `key_frames.fast_key_frames` builds the same from
+    columns."""
+
+    slots: list[int]  # K  row * 7 + slot (SENSOR_SLOTS)
+    tokens: list[str]  # K sample_data tokens
+    filenames: list[str]  # K as in the table
+    timestamps: list[int]  # K µs
+    widths: list[int]  # K pixels (0 when absent)
+    heights: list[int]  # K
+    calibrated_sensor: list[dict]  # K records of table calibrated_sensor
+    ego_rotation: np.ndarray  # K, 4  w, x, y, z (finite)
+    ego_translation: np.ndarray  # K, 3
+    what: Any  # what[k]: 'table sample_data: record TOKEN' (for messages)
+    ego_what: Any  # the same for the ego poses
+
+
+def _key_frames(tables: NuScenesTables, sel: Selection, check_files: bool) -> KeyFrames:
+    """`KeyFrames` from the dict tables, with a one-line error for every malformed record."""
+    picked = _picked(tables, sel)
+    flat: list[dict] = []
+    slots: list[int] = []
+    for row, rec in enumerate(sel.sample_recs):
+        base = row * NUM_SLOTS
+        if picked[base] is None:
+            raise UserError(f"table sample_data: sample {rec['token']} has no key-frame {LIDAR_CHANNEL} record")
+        for slot in range(NUM_SLOTS):
+            sd = picked[base + slot]
+            if sd is None:
+                if check_files:
+                    raise UserError(f"table sample_data: sample {rec['token']} has no key-frame "
+                                    f"{SENSOR_SLOTS[slot]} record (needed for images; --tables-only skips cameras)")
+                continue
+            flat.append(sd)
+            slots.append(base + slot)
+    cs_recs = _follow_all(tables, flat, "calibrated_sensor_token", "calibrated_sensor")
+    ep_recs = _follow_all(tables, flat, "ego_pose_token", "ego_pose")
+    what, ep_what = _Names("sample_data", flat), _Names("ego_pose", ep_recs)
+    stamps = _values(tables, "sample_data", flat, "timestamp")
+    widths = [w or 0 for w in map(dict.get, flat, repeat("width"))]
+    heights = [h or 0 for h in map(dict.get, flat, repeat("height"))]
+    if not set(map(type, stamps)) <= {int}:
+        k = next(k for k, t in enumerate(stamps) if type(t) is not int)
+        raise UserError(f"{what[k]} field 'timestamp' = {stamps[k]!r}: expected µs (int)")
+    if not (set(map(type, widths)) | set(map(type, heights)) <= {int} and min(widths, default=0) >= 0
+            and min(heights, default=0) >= 0):
+        k = next(k for k, (w, h) in enumerate(zip(widths, heights))
+                 if not (type(w) is int and type(h) is int and w >= 0 and h >= 0))
+        raise UserError(f"{what[k]} fields 'width'/'height' = {(widths[k], heights[k])!r}: expected pixels (int)")
+    return KeyFrames(
+        slots=slots, tokens=[sd["token"] for sd in flat], filenames=_values(tables, "sample_data", flat, "filename"),
+        timestamps=stamps, widths=widths, heights=heights, calibrated_sensor=cs_recs,
+        ego_rotation=_float_rows(_values(tables, "ego_pose", ep_recs, "rotation"), 4, ep_what, "rotation"),
+        ego_translation=_float_rows(_values(tables, "ego_pose", ep_recs, "translation"), 3, ep_what, "translation"),
+        what=what, ego_what=ep_what)
 
 
 def gt_arrays(tables: NuScenesTables, tokens: list[str], key_global_T_ego: np.ndarray,
@@ -306,34 +375,20 @@ class SampleArrays:
 
 
 def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check_files: bool,
-                  bar: ProgressSteps | None = None) -> SampleArrays:
+                  bar: ProgressSteps | None = None,
+                  fast: "Callable[[NuScenesTables, Selection, bool], KeyFrames | None] | None" = None) -> SampleArrays:
     """The per-sample columns of the key frames of `scenes` (all if None), sample-table order (4 `bar` steps).
-    Only tables sample, scene, sensor, calibrated_sensor, sample_data and ego_pose are read."""
+    Only tables sample, scene, sensor, calibrated_sensor, sample_data and ego_pose are read. `fast`: the key
+    frames from columns (`key_frames.KeyFrameTables.key_frames`; None from it: the dict tables decide)."""
     bar = bar or ProgressSteps(total=0)  # not entered: advancing it does nothing
     root = tables.dataroot
     sel = _select(tables, scenes)
     bar.advance()
     n = len(sel.sample_recs)
-
-    # Gather the picked sample_data with their calibration and ego pose.
-    flat: list[dict] = []
-    slots: list[int] = []
-    for row, rec in enumerate(sel.sample_recs):
-        base = row * _NUM_SLOTS
-        if sel.picked[base] is None:
-            raise UserError(f"table sample_data: sample {rec['token']} has no key-frame {LIDAR_CHANNEL} record")
-        for slot in range(_NUM_SLOTS):
-            sd = sel.picked[base + slot]
-            if sd is None:
-                if check_files:
-                    raise UserError(f"table sample_data: sample {rec['token']} has no key-frame "
-                                    f"{SENSOR_SLOTS[slot]} record (needed for images; --tables-only skips cameras)")
-                continue
-            flat.append(sd)
-            slots.append(base + slot)
-    cs_recs = _follow_all(tables, flat, "calibrated_sensor_token", "calibrated_sensor")
-    ep_recs = _follow_all(tables, flat, "ego_pose_token", "ego_pose")
-    what = _Names("sample_data", flat)
+    kf = fast(tables, sel, check_files) if fast is not None else None
+    if kf is None:  # the general path: dict tables, every problem named
+        kf = _key_frames(tables, sel, check_files)
+    slots, cs_recs, what = kf.slots, kf.calibrated_sensor, kf.what
 
     # Calibration: one record per sensor and scene (or log), shared by many sample_data -> convert once.
     cs_pos: dict[int, int] = {}
@@ -344,28 +399,14 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
         _rotations(_float_rows([tables.field("calibrated_sensor", c, "rotation") for c in cs_uniq], 4, cs_what,
                                "rotation"), cs_what, "rotation"),
         _float_rows([tables.field("calibrated_sensor", c, "translation") for c in cs_uniq], 3, cs_what, "translation"))
-    ep_what = _Names("ego_pose", ep_recs)
-    global_T_ego = _transforms(
-        _rotations(_float_rows(_values(tables, "ego_pose", ep_recs, "rotation"), 4, ep_what, "rotation"),
-                   ep_what, "rotation"),
-        _float_rows(_values(tables, "ego_pose", ep_recs, "translation"), 3, ep_what, "translation"))
-    names = _values(tables, "sample_data", flat, "filename")
-    if not all(map(is_plain_relative, names)):  # normalise the others (or name the bad one)
+    global_T_ego = _transforms(_rotations(kf.ego_rotation, kf.ego_what, "rotation"), kf.ego_translation)
+    names = kf.filenames
+    if not all_plain_relative(names):  # normalise the others (or name the bad one)
         names = [check_relative_name(nm, lambda k=k: f"{what[k]} field 'filename'", dataroot=root)
                  for k, nm in enumerate(names)]
-    stamps = _values(tables, "sample_data", flat, "timestamp")
-    widths = [w or 0 for w in map(dict.get, flat, repeat("width"))]
-    heights = [h or 0 for h in map(dict.get, flat, repeat("height"))]
-    if not set(map(type, stamps)) <= {int}:
-        k = next(k for k, t in enumerate(stamps) if type(t) is not int)
-        raise UserError(f"{what[k]} field 'timestamp' = {stamps[k]!r}: expected µs (int)")
-    if not (set(map(type, widths)) | set(map(type, heights)) <= {int} and min(widths, default=0) >= 0
-            and min(heights, default=0) >= 0):
-        k = next(k for k, (w, h) in enumerate(zip(widths, heights))
-                 if not (type(w) is int and type(h) is int and w >= 0 and h >= 0))
-        raise UserError(f"{what[k]} fields 'width'/'height' = {(widths[k], heights[k])!r}: expected pixels (int)")
+    stamps, widths, heights = kf.timestamps, kf.widths, kf.heights
     intr_u = np.zeros((len(cs_uniq), 3, 3))
-    cam_u = sorted({cs_of[k] for k, s in enumerate(slots) if s % _NUM_SLOTS})
+    cam_u = sorted({cs_of[k] for k, s in enumerate(slots) if s % NUM_SLOTS})
     if cam_u:
         ks = [cs_uniq[i].get("camera_intrinsic") for i in cam_u]
         try:
@@ -388,14 +429,14 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
     bar.advance()
 
     # Key-frame ego pose per sample = that of its LIDAR_TOP record (the first of each row).
-    starts = np.searchsorted(np.asarray(slots, dtype=np.int64) // _NUM_SLOTS, np.arange(n + 1))
+    starts = np.searchsorted(np.asarray(slots, dtype=np.int64) // NUM_SLOTS, np.arange(n + 1))
     key_pose = global_T_ego[starts[:-1]] if n else np.zeros((0, 4, 4))
     tokens = [r["token"] for r in sel.sample_recs]
     slots_a = np.asarray(slots, dtype=np.int64)
     k0 = starts[:-1]  # the LIDAR_TOP record of each sample
-    cam_k = np.flatnonzero(slots_a % _NUM_SLOTS != 0)
+    cam_k = np.flatnonzero(slots_a % NUM_SLOTS != 0)
     cs_of_a = np.asarray(cs_of, dtype=np.int64)
-    sd_tok = [sd["token"] for sd in flat]
+    sd_tok = kf.tokens
     k0l, cam_kl = k0.tolist(), cam_k.tolist()
     recs = sel.sample_recs
     arrays: dict[str, np.ndarray] = {
@@ -408,7 +449,7 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
         "lidar_sd_token": bytes_array([sd_tok[k] for k in k0l]),
         "ego_T_lidar": ego_T_sensor_u[cs_of_a[k0]].reshape(n, 4, 4), "global_T_ego": key_pose.reshape(n, 4, 4),
         **scatter_cameras(
-            n, (slots_a[cam_k] // _NUM_SLOTS) * NUM_CAMERAS + slots_a[cam_k] % _NUM_SLOTS - 1,
+            n, (slots_a[cam_k] // NUM_SLOTS) * NUM_CAMERAS + slots_a[cam_k] % NUM_SLOTS - 1,
             paths=[names[k] for k in cam_kl], sd_tokens=[sd_tok[k] for k in cam_kl],
             timestamps=np.array([stamps[k] for k in cam_kl], dtype=np.int64).reshape(-1),
             intrinsics=intr_u[cs_of_a[cam_k]], ego_T_cam=ego_T_sensor_u[cs_of_a[cam_k]],

@@ -68,6 +68,22 @@ def is_plain_relative(relative: Any) -> bool:
             and relative[1:2] != ":")
 
 
+def all_plain_relative(names: list[Any]) -> bool:
+    """`all(map(is_plain_relative, names))`, with a few substring searches over the joined names when every name
+    is a string (a name with a newline takes the one-by-one test)."""
+    if not names:
+        return True
+    if set(map(type, names)) != {str}:
+        return False
+    text = "\n" + "\n".join(names) + "\n"
+    if text.count("\n") != len(names) + 1:
+        return all(map(is_plain_relative, names))  # a newline inside a name
+    bad = ("\n\n", "\n.", "\n/", "\n\\", "/\n", "/.", "//", "\\", "\x00")
+    if any(b in text for b in bad):
+        return False
+    return ":" not in text or all(n[1:2] != ":" for n in names)  # no drive letter
+
+
 def check_relative_name(relative: Any, what: str | Callable[[], str], *, dataroot: str | os.PathLike = "") -> str:
     """Validate a file name taken from the tables and return it normalised ('a/./b' -> 'a/b').
 

@@ -51,14 +51,15 @@ def read_exact(f, n: int, what: str) -> bytearray:
     return buf
 
 
-def kill_child(pid: int, read_fd: int) -> None:
-    """Stop a child that is no longer needed, reap it and close our end of its pipe."""
+def kill_child(pid: int, read_fd: int | None) -> None:
+    """Stop a child that is no longer needed, reap it and close our end of its pipe (None: already closed)."""
     try:
         os.kill(pid, signal.SIGKILL)
     except ProcessLookupError:
         pass
     os.waitpid(pid, 0)
-    os.close(read_fd)
+    if read_fd is not None:
+        os.close(read_fd)
 
 
 class SharedBuffer:
