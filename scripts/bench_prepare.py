@@ -242,7 +242,8 @@ def main() -> None:
                          "2-core VM the memory state of the machine moves single runs by about 20 %%)")
     args = ap.parse_args()
     if args.repeats < 1:
-        raise SystemExit("--repeats: expected >= 1")
+        print(f"bench_prepare: error: --repeats {args.repeats}: expected a count >= 1", file=sys.stderr)
+        raise SystemExit(2)
 
     from rich.console import Console
     from rich.table import Table

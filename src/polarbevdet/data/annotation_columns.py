@@ -33,9 +33,6 @@ from polarbevdet.data.info_columns import CodedAnnotations, decode
 from polarbevdet.data.tables import NuScenesTables, gc_paused
 from polarbevdet.utils.forked import SharedBuffer, fork_allowed, kill_child, receive_message, send_message, spawn
 
-_KEEP_ALIVE: list = []  # what a child parsed: freed by os._exit, not one object at a time
-
-
 class Chunks:
     """Where the rows of each decoded chunk start among all rows (file order), and the last rows resolved."""
 

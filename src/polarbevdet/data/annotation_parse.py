@@ -112,14 +112,13 @@ def chunk(buf: Any, bounds: list[int], j: int) -> memoryview:
     return memoryview(buf)[lo:hi + 1]
 
 
-def decode_part(buf: Any, keep_alive: list | None = None) -> dict[str, Any] | None:
+def decode_part(buf: Any) -> dict[str, Any] | None:
     """Columns of the records of the JSON array `buf` (table order), or None when the fast path does not apply.
 
     `token` and `instance_token` as 'S32' arrays (the info files store them); the `hex_keys` of every token field
     as `<name>_key` and of the attribute as `attribute_key` (the joins sort and search numbers; computed here so
     that processes share the work), `has_prev` / `has_next` / `has_attribute`; `visibility` int16 codes into
-    `visibility_vocab` (None -> ""); `translation`, `size` (N, 3), `rotation` (N, 4), the two point counts (N,).
-    `keep_alive` takes the decoded records (for a process about to `os._exit`: not freed one by one)."""
+    `visibility_vocab` (None -> ""); `translation`, `size` (N, 3), `rotation` (N, 4), the two point counts (N,)."""
     a = np.frombuffer(buf, dtype=np.uint8)
     if (a == _BACKSLASH).any():
         return None  # an escape: quotes alone no longer delimit the strings
@@ -127,8 +126,6 @@ def decode_part(buf: Any, keep_alive: list | None = None) -> dict[str, Any] | No
         recs = _decoder().decode(buf)
     except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
         return None
-    if keep_alive is not None:
-        keep_alive.append(recs)
     n = len(recs)
     values = _token_values(a, n)
     if values is None:

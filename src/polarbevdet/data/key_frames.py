@@ -126,12 +126,13 @@ class KeyFrameTables:
                                   3 * k).reshape(k, 3)
         if not (np.isfinite(rotation).all() and np.isfinite(translation).all()):
             return None
-        cs_record = dict(zip(tables.index("calibrated_sensor"), tables.table("calibrated_sensor")))  # token order
+        cs_index, cs_table = tables.index("calibrated_sensor"), tables.table("calibrated_sensor")
         tokens = list(map(attrgetter("token"), recs))
         return KeyFrames(
             slots=flat.tolist(), tokens=tokens, filenames=list(map(attrgetter("filename"), recs)),
             timestamps=list(map(attrgetter("timestamp"), recs)), widths=widths, heights=heights,
-            calibrated_sensor=list(map(cs_record.__getitem__, map(attrgetter("calibrated_sensor_token"), recs))),
+            calibrated_sensor=list(map(cs_table.__getitem__,
+                                       map(cs_index.__getitem__, map(attrgetter("calibrated_sensor_token"), recs)))),
             ego_rotation=rotation, ego_translation=translation, what=_Labels("sample_data", tokens),
             ego_what=_Labels("ego_pose", [p.token for p in poses]))
 

@@ -28,9 +28,8 @@ from polarbevdet.data.infos import InfoWriter, info_path
 from polarbevdet.data.key_frames import KeyFrameTables
 from polarbevdet.data.records import SampleRecord
 from polarbevdet.data.samples import gt_arrays, sample_arrays
-from polarbevdet.data.tables import gc_paused
 from polarbevdet.data.splits import resolve_split_scenes
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.tables import NuScenesTables, gc_paused
 from polarbevdet.errors import UserError
 from polarbevdet.utils.atomic import write_json_atomic
 from polarbevdet.utils.outdir import OutputFolder
@@ -78,11 +77,6 @@ def prepare_data(
     sensor-file check (GT, poses and calibration only; cameras may then be absent from the tables).
     """
     folder = OutputFolder(out, command="prepare-data", inputs=[p for p in (dataroot, split_file) if p is not None])
-    return _prepare(folder, dataroot, version, splits, split_file, tables_only)
-
-
-def _prepare(folder: OutputFolder, dataroot: str | os.PathLike, version: str, splits: Sequence[str] | str | None,
-             split_file: str | os.PathLike | None, tables_only: bool) -> dict[str, Any]:
     tables = NuScenesTables(dataroot, version)
     # The GT columns of the largest table come from a forked child (or in-process) while the parent reads
     # the other tables; None -> the general path reads sample_annotation itself (and names any problem).
@@ -107,8 +101,10 @@ def _prepare(folder: OutputFolder, dataroot: str | os.PathLike, version: str, sp
                                  fast=fast.key_frames if fast else None)
             tables.release("sample_data", "ego_pose")  # the largest tables: their memory serves what follows
             fast = None
-            parts = {name: base.subset([i for i, sc in enumerate(base.scene_names) if sc in set(scenes)])
-                     for name, scenes in split_scenes.items()}
+            parts = {}
+            for name, scenes in split_scenes.items():
+                wanted = set(scenes)
+                parts[name] = base.subset([i for i, sc in enumerate(base.scene_names) if sc in wanted])
             if not any(part.tokens for part in parts.values()):
                 raise UserError(f"every requested split is empty ({', '.join(parts)}): no key frame of their scenes "
                                 f"in {dataroot_abs} ({version}); nothing written")

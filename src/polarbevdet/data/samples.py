@@ -183,8 +183,8 @@ def _picked(tables: NuScenesTables, sel: Selection) -> list[dict | None]:
 @dataclass
 class KeyFrames:
     """The key-frame sample_data records of the selected samples (one per sample and sensor slot, row-major) with
-    their calibration and the ego pose at their own timestamp; `key_frames.fast_key_frames` builds the same from
-    columns."""
+    their calibration and the ego pose at their own timestamp; `key_frames.KeyFrameTables.key_frames` builds the
+    same from typed records."""
 
     slots: list[int]  # K  row * 7 + slot (SENSOR_SLOTS)
     tokens: list[str]  # K sample_data tokens
