@@ -98,3 +98,39 @@ def test_inconsistent_links_give_the_general_path_velocities(tmp_path, realgt_mi
     np.testing.assert_array_equal(fast.velocity, ref.velocity)
     changed = [ref.tokens.index(t) for t in (a["token"], b2["token"])]
     assert np.isfinite(ref.velocity[changed]).all()
+
+
+def test_links_outside_the_time_order_of_an_instance_are_found_by_token(tmp_path, realgt_minival):
+    """prev / next come from one sort of each instance's annotations in time, checked token by token: links that
+    do not follow that order (a chain relinked backwards, a link to another instance, a link to the annotation two
+    samples on, a table in shuffled order) are searched for and give the general path's velocities."""
+    import random
+    import shutil
+
+    root = tmp_path / "relinked"
+    shutil.copytree(realgt_minival, root)
+    path = root / "v1.0-mini" / "sample_annotation.json"
+    records = json.loads(path.read_text())
+    by_token = {r["token"]: r for r in records}
+    chains = [r for r in records if r["prev"] == "" and r["next"] and by_token[r["next"]]["next"]]
+    a, b = chains[0], by_token[chains[0]["next"]]
+    c = by_token[b["next"]]
+    a["next"], b["prev"] = "", ""  # backwards: c -> b -> a in the links, a, b, c in time
+    c["prev"], c["next"], b["next"] = "", b["token"], a["token"]
+    b["prev"], a["prev"] = c["token"], b["token"]
+    d, e = chains[1], chains[2]  # d.next names e's successor (another instance)
+    d["next"] = e["next"]
+    f = chains[3]  # f.next skips one
+    f["next"] = by_token[f["next"]]["next"]
+    random.Random(0).shuffle(records)
+    path.write_text(json.dumps(records, indent=0))
+    tables = NuScenesTables(root, "v1.0-mini")
+    tokens = [s["token"] for s in tables.table("sample")]
+    columns = annotation_columns(root, "v1.0-mini")
+    assert columns is not None
+    fast = load_annotations_flat(tables, tokens, columns=columns)
+    ref = load_annotations_flat(NuScenesTables(root, "v1.0-mini"), tokens)
+    assert fast.tokens == ref.tokens
+    np.testing.assert_array_equal(fast.velocity, ref.velocity)
+    changed = [ref.tokens.index(t) for t in (a["token"], c["token"], d["token"], f["token"])]
+    assert np.isfinite(ref.velocity[changed]).all()

@@ -10,7 +10,7 @@ import random
 import numpy as np
 import pytest
 
-from polarbevdet.data.annotation_parse import chunk, chunk_bounds, decode_part, hex_keys
+from polarbevdet.data.annotation_parse import RECORDS_PER_DECODE, chunk, chunk_bounds, decode_part, hex_keys
 
 pytest.importorskip("msgspec")
 
@@ -125,7 +125,9 @@ MUTATIONS = {
 
 @pytest.mark.parametrize("mutation", sorted(MUTATIONS))
 def test_malformed_records_are_refused(records, mutation):
-    for at in (0, 17, len(records) - 1):  # first, middle, last record
+    assert len(records) > RECORDS_PER_DECODE + 1  # msgspec decodes several runs of records
+    # first, middle, last record; the last of the first run msgspec decodes, the first of the second
+    for at in (0, 17, len(records) - 1, RECORDS_PER_DECODE - 1, RECORDS_PER_DECODE):
         recs = [dict(r) for r in records]
         MUTATIONS[mutation](recs[at])
         assert _decode(json.dumps(recs, indent=0)) is None, (mutation, at)
@@ -141,3 +143,25 @@ def test_repeated_key_is_refused(records):
 def test_empty_table_gives_empty_columns():
     got = _decode("[]")
     assert got is not None and len(got["token"]) == 0 and got["translation"].shape == (0, 3)
+
+
+@pytest.mark.parametrize("damage", ["no comma", "comma doubled", "brace dropped", "record split", "no closing bracket",
+                                    "bracket twice", "trailing garbage"])
+def test_damaged_text_where_the_runs_are_cut_is_refused(records, damage):
+    """msgspec decodes the records RECORDS_PER_DECODE at a time, each run cut at the ',' between two records: JSON
+    that is broken there, or at either end of the array, is refused (never patched into a valid array)."""
+    recs = records[:RECORDS_PER_DECODE + 5]
+    text = json.dumps(recs, indent=0)
+    assert _decode(text + "\n  ") is not None  # trailing whitespace is JSON
+    cut = text.index('{\n"token": "' + recs[RECORDS_PER_DECODE]["token"])
+    comma = text.rindex(",", 0, cut)
+    damaged = {
+        "no comma": text[:comma] + " " + text[comma + 1:],
+        "comma doubled": text[:comma] + ",," + text[comma + 1:],
+        "brace dropped": text[:comma - 1] + " " + text[comma:],  # the '}' of the record before the cut
+        "record split": text[:comma] + "}, {" + text[comma + 1:],
+        "no closing bracket": text.rstrip()[:-1] + "}",
+        "bracket twice": text + "]",
+        "trailing garbage": text + " x",
+    }[damage]
+    assert _decode(damaged) is None

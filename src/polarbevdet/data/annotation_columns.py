@@ -132,8 +132,8 @@ class AnnotationColumns:
 
 def _first_seen(code: np.ndarray, vocab: list[str]) -> tuple[np.ndarray, list[str]]:
     """Codes and vocabulary renumbered in first-seen order (as `info_columns.codes` numbers them)."""
-    uniq, first = np.unique(code, return_index=True)
-    order = uniq[np.argsort(first)]
+    present = np.flatnonzero(np.bincount(code, minlength=len(vocab)))  # a few codes: one pass for each
+    order = present[np.argsort([int(np.argmax(code == c)) for c in present.tolist()])]
     remap = np.zeros(len(vocab), dtype=np.int16)
     remap[order] = np.arange(order.size, dtype=np.int16)
     return remap[code], [vocab[i] for i in order.tolist()]
@@ -163,38 +163,59 @@ def _joined(parts_: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _unique_upper(*keys: np.ndarray) -> bool:
+    """No two of the (N, 2) `hex_keys` share their upper half (then no token repeats; `KeyIndex.unique`)."""
+    hi = np.sort(np.concatenate([k[:, 0] for k in keys]))
+    return bool((hi[1:] != hi[:-1]).all())
+
+
+def _chain_neighbours(instance: np.ndarray, when: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row of the annotation before and after each one of the same instance in time (-1: none), from one sort
+    by (instance, time): the prev / next of every consistent table, which the caller verifies by token."""
+    order = np.argsort(instance.astype(np.int64) * (int(when.max(initial=0)) + 1) + when)
+    same = np.flatnonzero(instance[order[1:]] == instance[order[:-1]])  # order[same] precedes order[same + 1]
+    before, after = np.full(len(order), -1, dtype=np.int64), np.full(len(order), -1, dtype=np.int64)
+    before[order[same + 1]], after[order[same]] = order[same], order[same + 1]
+    return before, after
+
+
+def _equal_keys(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise equality of two (N, 2) key arrays."""
+    return (a[:, 0] == b[:, 0]) & (a[:, 1] == b[:, 1])
+
+
 def build_columns(join: AnnotationJoin, parts_: list[dict[str, Any]]) -> AnnotationColumns | None:
     """`AnnotationColumns` of the joined parts (`AnnotationJoin.apply` of `annotation_parse.decode_part`, in file
     order): prev/next linked by token, velocities by the devkit rule; None when the fast path does not apply."""
     p = _joined(parts_)
     rows, label, trans = p["sample_row"], p["label"].astype(np.int64), p["translation"]
     n = len(label)
-    index = KeyIndex(np.concatenate([p["token_key"], p["dropped_token_key"]]))  # rows >= n: dropped ones
-    if not index.unique:
+    token_key = p["token_key"]
+    if not _unique_upper(token_key, p["dropped_token_key"]):
         return None
-    has = {name: p[f"has_{name}"] for name in ("prev", "next")}
-    pos = {"prev": np.full(n, -1, dtype=np.int64), "next": np.full(n, -1, dtype=np.int64)}
-    pos["prev"][has["prev"]] = index.find(p["prev_key"][has["prev"]])
-    # next = the annotation whose prev we are, as every consistent table has it: checked against the `next`
-    # field, and searched for only where that does not hold
-    linked = np.flatnonzero((pos["prev"] >= 0) & (pos["prev"] < n))  # rows whose prev is a kept row
-    pos["next"][pos["prev"][linked]] = linked
-    guess = pos["next"]
-    ok = has["next"] & (guess >= 0)
-    ok[ok] = (p["next_key"][ok] == p["token_key"][guess[ok]]).all(axis=1)
-    pos["next"][~ok] = -1
-    rest = np.flatnonzero(has["next"] & ~ok)
-    pos["next"][rest] = index.find(p["next_key"][rest])
-    found = np.concatenate([pos["prev"][has["prev"]], pos["next"][has["next"]]])
-    if ((found < 0) | (found >= n)).any():
-        return None  # dangling, or a neighbour of a dropped category (same instance: not in real data): general path
     ts = join.sample_timestamp[rows]
-    ends = {}
-    for name in ("prev", "next"):
-        t, when = trans.copy(), ts.copy()
-        t[has[name]], when[has[name]] = trans[pos[name][has[name]]], ts[pos[name][has[name]]]
-        ends[name] = (t, when)
-    vel = devkit_velocity(*ends["prev"], *ends["next"], has_prev=has["prev"], has_next=has["next"])
+    # A consistent table chains each instance's annotations in time: one sort gives every prev and next, each
+    # verified against the token in its field; the rest (if any) are searched among all tokens, dropped ones too.
+    time_rank = np.empty(len(join.sample_timestamp), dtype=np.int64)
+    time_rank[np.argsort(join.sample_timestamp, kind="stable")] = np.arange(len(time_rank))
+    guesses = dict(zip(("prev", "next"), _chain_neighbours(p["instance_row"], time_rank[rows])))
+    index: KeyIndex | None = None
+    pos, has = {}, {}
+    for name, guess in guesses.items():
+        has[name] = p[f"has_{name}"]
+        ok = has[name] & (guess >= 0)
+        ok[ok] = _equal_keys(p[f"{name}_key"][ok], token_key[guess[ok]])
+        pos[name] = np.where(ok, guess, -1)
+        rest = np.flatnonzero(has[name] & ~ok)
+        if rest.size:
+            index = index or KeyIndex(np.concatenate([token_key, p["dropped_token_key"]]))  # rows >= n: dropped
+            found = index.find(p[f"{name}_key"][rest])
+            if ((found < 0) | (found >= n)).any():
+                return None  # dangling, or a neighbour of a dropped category (not in real data): general path
+            pos[name][rest] = found
+    me = np.arange(n)
+    first, last = np.where(has["prev"], pos["prev"], me), np.where(has["next"], pos["next"], me)
+    vel = devkit_velocity(trans[first], ts[first], trans[last], ts[last], has_prev=has["prev"], has_next=has["next"])
     return AnnotationColumns(
         sample_row=rows, label=label, token=p["token"], instance_token=p["instance_token"],
         attribute=p["attribute"].astype(np.int64), attribute_vocab=["", *join.attribute_names],

@@ -129,9 +129,9 @@ class AnnotationJoin:
                    attributes=KeyIndex(c["attribute_keys"]), attribute_names=list(c["attribute_names"]))
 
     def apply(self, part: dict[str, Any]) -> dict[str, Any] | None:
-        """A decoded chunk (`annotation_parse.decode_part`) joined: `sample_row` (int64, into table sample), `label`
-        (int8: `instance_label`) and `attribute` (int8: 0 none, k + 1 = `attribute_names[k]`) in place of its
-        sample, instance and attribute keys, and only the rows of a detection class or a bicycle rack (the others
+        """A decoded chunk (`annotation_parse.decode_part`) joined: `sample_row` (int64, into table sample),
+        `instance_row` (int64, into table instance), `label` (int8: `instance_label`) and `attribute` (int8: 0 none,
+        k + 1 = `attribute_names[k]`) in place of its sample, instance and attribute keys, and only the rows of a detection class or a bicycle rack (the others
         leave only their `dropped_token_key`, for the uniqueness of tokens); None for a dangling reference or a
         non-detection attribute."""
         rows = self.samples.find_runs(part.pop("sample_token_key"))
@@ -147,7 +147,7 @@ class AnnotationJoin:
         attribute = np.zeros(len(rows), dtype=np.int8)
         attribute[has_attr] = attr_pos + 1
         label = self.instance_label[inst].astype(np.int8)
-        part.update(sample_row=rows, label=label, attribute=attribute)
+        part.update(sample_row=rows, label=label, attribute=attribute, instance_row=inst)
         dropped = label == DROPPED_LABEL
         part["dropped_token_key"] = part["token_key"][dropped]
         if dropped.any():

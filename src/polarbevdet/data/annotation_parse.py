@@ -112,6 +112,10 @@ def chunk(buf: Any, bounds: list[int], j: int) -> memoryview:
     return memoryview(buf)[lo:hi + 1]
 
 
+RECORDS_PER_DECODE = 1024  # msgspec decodes this many records at a time: their Python objects (about 1 KB each)
+# fit in the one empty arena CPython's allocator keeps, so no chunk maps fresh memory for them
+
+
 def decode_part(buf: Any) -> dict[str, Any] | None:
     """Columns of the records of the JSON array `buf` (table order), or None when the fast path does not apply.
 
@@ -122,12 +126,14 @@ def decode_part(buf: Any) -> dict[str, Any] | None:
     a = np.frombuffer(buf, dtype=np.uint8)
     if (a == _BACKSLASH).any():
         return None  # an escape: quotes alone no longer delimit the strings
-    try:
-        recs = _decoder().decode(buf)
-    except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
+    strings = _strings(a)
+    if strings is None:
         return None
-    n = len(recs)
-    values = _token_values(a, n)
+    n = strings.keys.size // _FIELDS  # every record has the 12 keys once (checked below)
+    numbers = _numbers(a, strings, n)
+    if numbers is None:
+        return None
+    values = _token_values(a, n, strings)
     if values is None:
         return None
     out: dict[str, Any] = {}
@@ -141,19 +147,110 @@ def decode_part(buf: Any) -> dict[str, Any] | None:
             out[name] = digits.view("S32").reshape(n)
         elif name in ("prev", "next", "attribute"):
             out[f"has_{name}"] = has
-    vis = [v or "" for v in map(attrgetter("visibility_token"), recs)]
-    vocab = list(dict.fromkeys(vis))
-    index = {v: i for i, v in enumerate(vocab)}
-    out["visibility"] = np.fromiter(map(index.__getitem__, vis), dtype=np.int16, count=n)
-    out["visibility_vocab"] = vocab
-    # one pass for the ten numbers of each record, one for the two counts
-    nested = chain.from_iterable(map(attrgetter("translation", "size", "rotation"), recs))
-    floats = np.fromiter(chain.from_iterable(nested), dtype=np.float64, count=10 * n).reshape(n, 10)
+    floats, counts, out["visibility"], out["visibility_vocab"] = numbers
     out["translation"], out["size"], out["rotation"] = floats[:, :3], floats[:, 3:6], floats[:, 6:]
-    counts = np.fromiter(chain.from_iterable(map(attrgetter("num_lidar_pts", "num_radar_pts"), recs)),
-                         dtype=np.int64, count=2 * n).reshape(n, 2)
     out["num_lidar_pts"], out["num_radar_pts"] = counts[:, 0], counts[:, 1]
     return out
+
+
+class _Strings:
+    """Where the strings of a text are (no backslash: quotes pair up) and which of them are keys."""
+
+    def __init__(self, start: np.ndarray, end: np.ndarray, after: np.ndarray, keys: np.ndarray) -> None:
+        self.start, self.end = start, end  # opening and closing quote of each string
+        self.after = after  # the first non-space after each string: ':' for a key, else ',', ']' or '}'
+        self.keys = keys  # string numbers of the keys, in text order
+
+
+def _strings(a: np.ndarray) -> _Strings | None:
+    q = np.flatnonzero(a == _QUOTE)
+    start, end = q[0::2], q[1::2]
+    if start.size != end.size:
+        return None
+    after = _skip_space(a, end + 1)
+    keys = np.flatnonzero(a[after] == _COLON)
+    if keys.size % _FIELDS:
+        return None  # a repeated or missing key
+    return _Strings(start, end, after, keys)
+
+
+def _numbers(a: np.ndarray, strings: _Strings, n: int):
+    """msgspec's decode of the `n` records under the strict schema, RECORDS_PER_DECODE at a time (each run cut at
+    the ',' between two records: the one before the '{' that opens a record's first key): (N, 10) translation,
+    size, rotation; (N, 2) point counts; visibility codes and vocabulary. None when anything is refused."""
+    first, last = _text_ends(a)
+    if n == 0 or first < 0 or a[first] != _LBRACKET or a[last] != _RBRACKET:
+        return _empty_numbers(a, n)
+    floats, counts = np.empty((n, 10)), np.empty((n, 2), dtype=np.int64)
+    vis: list[str] = []
+    lo, piece = first, bytearray(1 << 20)  # from the opening '['
+    done, decoder = 0, _decoder()
+    while done < n:
+        upto = min(n, done + RECORDS_PER_DECODE)
+        hi = last if upto == n else _before_record(a, strings, upto)  # the ']', or the ',' after record upto-1
+        if hi is None:
+            return None
+        size = hi - lo + 1
+        if size > len(piece):
+            piece = bytearray(size)
+        piece[:size] = a[lo:hi + 1].data
+        piece[0], piece[size - 1] = _LBRACKET, _RBRACKET
+        try:
+            recs = decoder.decode(memoryview(piece)[:size])
+        except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
+            return None
+        if len(recs) != upto - done:
+            return None
+        nested = chain.from_iterable(map(attrgetter("translation", "size", "rotation"), recs))
+        floats[done:upto] = np.fromiter(chain.from_iterable(nested), dtype=np.float64,
+                                        count=10 * len(recs)).reshape(-1, 10)
+        counts[done:upto] = np.fromiter(chain.from_iterable(map(attrgetter("num_lidar_pts", "num_radar_pts"), recs)),
+                                        dtype=np.int64, count=2 * len(recs)).reshape(-1, 2)
+        vis.extend(v or "" for v in map(attrgetter("visibility_token"), recs))
+        del recs
+        done, lo = upto, hi
+    vocab = list(dict.fromkeys(vis))
+    index = {v: i for i, v in enumerate(vocab)}
+    return floats, counts, np.fromiter(map(index.__getitem__, vis), dtype=np.int16, count=n), vocab
+
+
+def _text_ends(a: np.ndarray) -> tuple[int, int]:
+    """Positions of the first and the last character that is not JSON whitespace ((-1, -1): none)."""
+    ends = []
+    for view, flip in ((a, False), (a[::-1], True)):
+        for width in (64, view.size):
+            found = np.flatnonzero(~_SPACE[view[:width]])
+            if found.size:
+                ends.append(a.size - 1 - int(found[0]) if flip else int(found[0]))
+                break
+        else:
+            return -1, -1
+    return ends[0], ends[1]
+
+
+def _empty_numbers(a: np.ndarray, n: int):
+    """`_numbers` of a text that is no array of records: None, unless it is a valid empty array."""
+    try:
+        recs = _decoder().decode(a.data)
+    except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
+        return None
+    if recs or n:
+        return None
+    return np.zeros((0, 10)), np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int16), []
+
+
+def _before_record(a: np.ndarray, strings: _Strings, r: int) -> int | None:
+    """Position of the ',' that precedes record `r` (whose first key is key 12 r), or None if the text there is
+    not `, {"key"`."""
+    p = int(strings.start[strings.keys[_FIELDS * r]]) - 1
+    while p > 0 and _SPACE[a[p]]:
+        p -= 1
+    if a[p] != ord("{"):
+        return None
+    p -= 1
+    while p > 0 and _SPACE[a[p]]:
+        p -= 1
+    return p if a[p] == ord(",") else None
 
 
 def _skip_space(a: np.ndarray, pos: np.ndarray) -> np.ndarray:
@@ -166,19 +263,14 @@ def _skip_space(a: np.ndarray, pos: np.ndarray) -> np.ndarray:
     return pos
 
 
-def _token_values(a: np.ndarray, n: int) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
+def _token_values(a: np.ndarray, n: int, strings: _Strings) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
     """From the text `a` of `n` records that msgspec accepted (the 12 fields, each at least once): for each
     `TOKEN_FIELDS` name and "attribute", (the (K, 2) `hex_keys` and (K, 32) uint8 digits of the K records that have
     one, which records: (n,) bool); None unless every value is as the module docstring says."""
     if n == 0:
         return {name: (np.zeros((0, 2), np.uint64), np.zeros((0, 32), np.uint8), np.zeros(0, bool))
                 for name in (*TOKEN_FIELDS, "attribute")}
-    q = np.flatnonzero(a == _QUOTE)
-    start, end = q[0::2], q[1::2]  # no backslash: quotes pair up
-    if start.size != end.size:
-        return None
-    after = _skip_space(a, end + 1)  # the ':' of a key, else ',', ']' or '}'
-    keys = np.flatnonzero(a[after] == _COLON)  # string numbers of the keys
+    start, end, after, keys = strings.start, strings.end, strings.after, strings.keys
     if keys.size != _FIELDS * n:
         return None  # a repeated key (the 12 names are all there)
     code = _KEY_CODE.ravel()[np.minimum(end[keys] - start[keys] - 1, 16) * 256 + a[start[keys] + 1]]

@@ -115,10 +115,13 @@ def prepare_data(
                     for name, part in parts.items():
                         writers[name].add(part.arrays)
                     columns = loader.result(tables)  # the GT last: the child may still be decoding sample_annotation
-                    for name, part in parts.items():
-                        box_arrays, vocab = gt_arrays(tables, part.tokens, part.key_pose, columns)
-                        writers[name].add(box_arrays)
-                        split = InfoColumns({**part.arrays, **box_arrays}, vocab)
+                    splits_ = {}
+                    for name, part in parts.items():  # each column is written while the next ones are computed
+                        box_arrays, vocab = gt_arrays(tables, part.tokens, part.key_pose, columns,
+                                                      sink=writers[name].add)
+                        splits_[name] = InfoColumns({**part.arrays, **box_arrays}, vocab)
+                    del columns
+                    for name, split in splits_.items():
                         meta = {"split": name, "version": version, "dataroot": dataroot_abs,
                                 "scenes": list(split_scenes[name]), "tables_only": bool(tables_only)}
                         writers.pop(name).finish(split, meta=meta)

@@ -240,9 +240,12 @@ def _key_frames(tables: NuScenesTables, sel: Selection, check_files: bool) -> Ke
 
 
 def gt_arrays(tables: NuScenesTables, tokens: list[str], key_global_T_ego: np.ndarray,
-              columns: "AnnotationColumns | None" = None) -> tuple[dict[str, np.ndarray], dict[str, list[str]]]:
+              columns: "AnnotationColumns | None" = None, *,
+              sink: Callable[[dict[str, np.ndarray]], None] | None = None,
+              ) -> tuple[dict[str, np.ndarray], dict[str, list[str]]]:
     """The `box_*` info columns of the samples `tokens` (GT in each key-frame ego frame, vectorised over all
-    boxes) and the attribute / visibility vocabularies."""
+    boxes) and the attribute / visibility vocabularies. `sink` is given each column as soon as it is computed,
+    in the order of the result (an `infos.InfoWriter` writes them meanwhile)."""
     # sample-major; `tokens` are unique, so the samples are `tokens`
     fa = columns.select_coded(tables, tokens) if columns is not None else \
         CodedAnnotations.from_flat(load_annotations_flat(tables, tokens))
@@ -256,23 +259,48 @@ def gt_arrays(tables: NuScenesTables, tokens: list[str], key_global_T_ego: np.nd
         tok = fa.token[i].decode()
         raise UserError(f"table sample_annotation: record {tok}: translation {trans[i].tolist()}, size "
                         f"{size_wlh[i].tolist()}, rotation {rot[i].tolist()}: expected finite numbers and a rotation")
-    box_sample = np.repeat(np.arange(len(tokens)), counts)  # M
-    r_t = np.swapaxes(key_global_T_ego[:, :3, :3], 1, 2)[box_sample]  # M, 3, 3  ego_R_global
-    center_ego = np.einsum("mij,mj->mi", r_t, trans - key_global_T_ego[box_sample, :3, 3])  # M, 3
-    x_axis = quat_x_axis(rot) if len(rot) else np.zeros((0, 3))  # M, 3  box +x in global
-    x_ego = np.einsum("mij,mj->mi", r_t, x_axis)  # M, 3
-    vel3 = np.concatenate([vel, np.zeros((len(vel), 1))], axis=1)  # M, 3
-    arrays = {
-        "box_offsets": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
-        "box_center_ego": center_ego, "box_size_lwh": size_wlh[:, [1, 0, 2]],
-        "box_yaw_ego": np.arctan2(x_ego[:, 1], x_ego[:, 0]),
-        "box_velocity_ego": np.einsum("mij,mj->mi", r_t, vel3)[:, :2],  # rotated, not translated
-        "box_center_global": trans, "box_rotation_global": rot, "box_velocity_global": vel,
-        "box_label": fa.label, "box_attribute": fa.attribute, "box_visibility": fa.visibility,
-        "box_num_lidar_pts": fa.num_lidar_pts.astype(np.int32), "box_num_radar_pts": fa.num_radar_pts.astype(np.int32),
-        "box_instance_token": fa.instance_token, "box_token": fa.token,
-    }
+    arrays: dict[str, np.ndarray] = {}
+
+    def emit(name: str, array: np.ndarray) -> None:
+        arrays[name] = array
+        if sink is not None:
+            sink({name: array})
+
+    emit("box_offsets", np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
+    center_ego, yaw_ego, velocity_ego = _boxes_in_ego(key_global_T_ego, np.repeat(np.arange(len(tokens)), counts),
+                                                      trans, rot, vel)
+    emit("box_center_ego", center_ego)
+    emit("box_size_lwh", np.take(size_wlh, [1, 0, 2], axis=1))
+    emit("box_yaw_ego", yaw_ego)
+    emit("box_velocity_ego", velocity_ego)
+    for name, array in (("box_center_global", trans), ("box_rotation_global", rot), ("box_velocity_global", vel),
+                        ("box_label", fa.label), ("box_attribute", fa.attribute), ("box_visibility", fa.visibility),
+                        ("box_num_lidar_pts", fa.num_lidar_pts.astype(np.int32)),
+                        ("box_num_radar_pts", fa.num_radar_pts.astype(np.int32)),
+                        ("box_instance_token", fa.instance_token), ("box_token", fa.token)):
+        emit(name, array)
     return arrays, {"attribute": fa.attribute_vocab, "visibility": fa.visibility_vocab}
+
+
+BOX_BLOCK = 1 << 16  # boxes per block of `_boxes_in_ego`: its per-box rotations stay in the cache
+
+
+def _boxes_in_ego(global_T_ego: np.ndarray, box_sample: np.ndarray, center: np.ndarray, rotation: np.ndarray,
+                  velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Global boxes in the ego frame of their sample: centre `R^T (c - t)`, yaw of the box's +x axis, velocity
+    rotated by `R^T` (not translated). (S, 4, 4), (M,), (M, 3), (M, 4) w, x, y, z, (M, 2) -> (M, 3), (M,), (M, 2).
+    In blocks of boxes, so that no (M, 3, 3) array of per-box rotations is made."""
+    m = len(box_sample)
+    center_ego, x_ego, velocity_ego = np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 2))
+    ego_R_global = np.swapaxes(global_T_ego[:, :3, :3], 1, 2)  # S, 3, 3
+    for lo in range(0, m, BOX_BLOCK):
+        b = slice(lo, lo + BOX_BLOCK)
+        s = box_sample[b]
+        r = ego_R_global[s]  # B, 3, 3
+        np.einsum("mij,mj->mi", r, center[b] - global_T_ego[s, :3, 3], out=center_ego[b])
+        np.einsum("mij,mj->mi", r, quat_x_axis(rotation[b]), out=x_ego[b])  # box +x: global -> ego
+        np.einsum("mij,mj->mi", r[:, :2, :2], velocity[b], out=velocity_ego[b])  # v_z = 0
+    return center_ego, np.arctan2(x_ego[:, 1], x_ego[:, 0]), velocity_ego
 
 
 class _Names:
