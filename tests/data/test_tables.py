@@ -137,3 +137,25 @@ def test_all_plain_relative_agrees_with_the_one_by_one_test():
                                  ([good, v, good] for v in variants)):
         assert all_plain_relative(combo) == all(map(is_plain_relative, combo)), combo
     assert all_plain_relative([]) and all_plain_relative([good] * 1000)
+
+
+def test_all_plain_relative_finds_a_bad_name_at_every_place_of_its_blocks():
+    """The pair test runs block by block: a bad pair at a block boundary, non-ASCII and surrogate names agree too."""
+    from polarbevdet.data import tables as T
+
+    good = "samples/CAM_FRONT/n015-2018__CAM_FRONT__1532402927612460.jpg"
+    names = [good] * (2 * T.PAIR_BLOCK // (len(good) + 1) + 3)
+    text_pos = 1  # where each name starts in the joined text ("\n" first)
+    starts = []
+    for n in names:
+        starts.append(text_pos)
+        text_pos += len(n) + 1
+    at = next(i for i, s in enumerate(starts) if s + len(good) >= T.PAIR_BLOCK)  # the name over the first boundary
+    for bad in ("a//b", "a/.b", "/a", ".a", "a/", ""):
+        for i in (at - 1, at, at + 1, len(names) - 1):
+            edited = list(names)
+            edited[i] = good[:T.PAIR_BLOCK - starts[i] - 2] + bad if bad else bad
+            assert T.all_plain_relative(edited) == all(map(T.is_plain_relative, edited)), (bad, i)
+    assert T.all_plain_relative(names + ["samples/é/ü.jpg"])
+    assert not T.all_plain_relative(names + ["samples/é//ü.jpg"])
+    assert T.all_plain_relative(["a\ud800b"]) == T.is_plain_relative("a\ud800b")

@@ -78,12 +78,12 @@ class AnnotationColumns:
     as columns; `load_annotations_flat(..., columns=)` and `samples.load_sample_columns` select from them."""
 
     sample_row: np.ndarray  # N int64  row of the annotation's sample in table `sample`
-    label: np.ndarray  # N int64  index into DETECTION_CLASSES, or RACK_LABEL
+    label: np.ndarray  # N int8  index into DETECTION_CLASSES, or RACK_LABEL
     token: np.ndarray | Parted  # N 'S32'
     instance_token: np.ndarray | Parted  # N 'S32'
-    attribute: np.ndarray  # N int64  index into attribute_vocab ('' first)
+    attribute: np.ndarray  # N int8  index into attribute_vocab ('' first)
     attribute_vocab: list[str]
-    visibility: np.ndarray  # N int64  index into visibility_vocab
+    visibility: np.ndarray  # N int16  index into visibility_vocab
     visibility_vocab: list[str]
     translation: np.ndarray  # N, 3
     size_wlh: np.ndarray | Parted  # N, 3
@@ -145,7 +145,8 @@ def _trimmed(tokens: np.ndarray) -> np.ndarray:
 
 
 # -- linking the joined parts -------------------------------------------------------------------------------------
-PARTED = ("token", "instance_token", "size", "rotation", "num_lidar_pts", "num_radar_pts")  # not concatenated
+PARTED = ("token", "instance_token", "size", "rotation", "num_lidar_pts", "num_radar_pts",  # not concatenated
+          "prev_key", "next_key")
 
 
 def _joined(parts_: list[dict[str, Any]]) -> dict[str, Any]:
@@ -165,61 +166,78 @@ def _joined(parts_: list[dict[str, Any]]) -> dict[str, Any]:
 
 def _unique_upper(*keys: np.ndarray) -> bool:
     """No two of the (N, 2) `hex_keys` share their upper half (then no token repeats; `KeyIndex.unique`)."""
-    hi = np.sort(np.concatenate([k[:, 0] for k in keys]))
+    hi = np.concatenate([k[:, 0] for k in keys])
+    hi.sort()
     return bool((hi[1:] != hi[:-1]).all())
 
 
 def _chain_neighbours(instance: np.ndarray, when: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Row of the annotation before and after each one of the same instance in time (-1: none), from one sort
     by (instance, time): the prev / next of every consistent table, which the caller verifies by token."""
-    order = np.argsort(instance.astype(np.int64) * (int(when.max(initial=0)) + 1) + when)
+    key = instance.astype(np.int64)  # N  instance-major, then time
+    key *= int(when.max(initial=0)) + 1
+    key += when
+    order = np.argsort(key)
+    del key
     same = np.flatnonzero(instance[order[1:]] == instance[order[:-1]])  # order[same] precedes order[same + 1]
     before, after = np.full(len(order), -1, dtype=np.int64), np.full(len(order), -1, dtype=np.int64)
-    before[order[same + 1]], after[order[same]] = order[same], order[same + 1]
+    first, second = order[same], order[same + 1]
+    before[second], after[first] = first, second
     return before, after
 
 
-def _equal_keys(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise equality of two (N, 2) key arrays."""
-    return (a[:, 0] == b[:, 0]) & (a[:, 1] == b[:, 1])
+def _linked(guess: np.ndarray, has: np.ndarray, link_key: Parted, token_key: np.ndarray) -> np.ndarray:
+    """Where `guess` (row or -1) names the row whose token is the link's (`link_key`), for the rows that `has` one:
+    that row; elsewhere -1. Chunk by chunk, one half of the keys at a time (no (N, 2) gathers)."""
+    ok = has & (guess >= 0)
+    starts = link_key.chunks.starts
+    for c, keys in enumerate(link_key.arrays):
+        rows = slice(starts[c], starts[c + 1])
+        at = np.maximum(guess[rows], 0)
+        for half in (0, 1):
+            ok[rows] &= token_key[at, half] == keys[:, half]
+    return np.where(ok, guess, -1)
 
 
 def build_columns(join: AnnotationJoin, parts_: list[dict[str, Any]]) -> AnnotationColumns | None:
     """`AnnotationColumns` of the joined parts (`AnnotationJoin.apply` of `annotation_parse.decode_part`, in file
-    order): prev/next linked by token, velocities by the devkit rule; None when the fast path does not apply."""
+    order): prev/next linked by token, velocities by the devkit rule; None when the fast path does not apply.
+    Written for a small peak of memory (about a million rows on trainval): every temporary goes when used."""
     p = _joined(parts_)
-    rows, label, trans = p["sample_row"], p["label"].astype(np.int64), p["translation"]
-    n = len(label)
-    token_key = p["token_key"]
+    rows, trans = p["sample_row"], p["translation"]
+    n = len(rows)
+    token_key = p.pop("token_key")
     if not _unique_upper(token_key, p["dropped_token_key"]):
         return None
-    ts = join.sample_timestamp[rows]
     # A consistent table chains each instance's annotations in time: one sort gives every prev and next, each
     # verified against the token in its field; the rest (if any) are searched among all tokens, dropped ones too.
     time_rank = np.empty(len(join.sample_timestamp), dtype=np.int64)
     time_rank[np.argsort(join.sample_timestamp, kind="stable")] = np.arange(len(time_rank))
-    guesses = dict(zip(("prev", "next"), _chain_neighbours(p["instance_row"], time_rank[rows])))
+    guesses = _chain_neighbours(p.pop("instance_row"), time_rank[rows])
     index: KeyIndex | None = None
     pos, has = {}, {}
-    for name, guess in guesses.items():
-        has[name] = p[f"has_{name}"]
-        ok = has[name] & (guess >= 0)
-        ok[ok] = _equal_keys(p[f"{name}_key"][ok], token_key[guess[ok]])
-        pos[name] = np.where(ok, guess, -1)
-        rest = np.flatnonzero(has[name] & ~ok)
+    for name, guess in zip(("prev", "next"), guesses):
+        has[name], link_key = p[f"has_{name}"], p.pop(f"{name}_key")
+        pos[name] = _linked(guess, has[name], link_key, token_key)
+        rest = np.flatnonzero(has[name] & (pos[name] < 0))
         if rest.size:
             index = index or KeyIndex(np.concatenate([token_key, p["dropped_token_key"]]))  # rows >= n: dropped
-            found = index.find(p[f"{name}_key"][rest])
+            found = index.find(link_key[rest])
             if ((found < 0) | (found >= n)).any():
                 return None  # dangling, or a neighbour of a dropped category (not in real data): general path
             pos[name][rest] = found
+        del link_key
+    del guesses, token_key, index
     me = np.arange(n)
-    first, last = np.where(has["prev"], pos["prev"], me), np.where(has["next"], pos["next"], me)
-    vel = devkit_velocity(trans[first], ts[first], trans[last], ts[last], has_prev=has["prev"], has_next=has["next"])
+    first, last = np.where(has["prev"], pos.pop("prev"), me), np.where(has["next"], pos.pop("next"), me)
+    del me
+    first_ts, last_ts = join.sample_timestamp[rows[first]], join.sample_timestamp[rows[last]]
+    xy = trans[:, :2]
+    vel = devkit_velocity(xy[first], first_ts, xy[last], last_ts, has_prev=has["prev"], has_next=has["next"])
     return AnnotationColumns(
-        sample_row=rows, label=label, token=p["token"], instance_token=p["instance_token"],
-        attribute=p["attribute"].astype(np.int64), attribute_vocab=["", *join.attribute_names],
-        visibility=p["visibility"].astype(np.int64), visibility_vocab=list(p["visibility_vocab"]),
+        sample_row=rows, label=p["label"], token=p["token"], instance_token=p["instance_token"],
+        attribute=p["attribute"], attribute_vocab=["", *join.attribute_names],
+        visibility=p["visibility"], visibility_vocab=list(p["visibility_vocab"]),
         translation=trans, size_wlh=p["size"], rotation=p["rotation"], velocity=vel,
         num_lidar_pts=p["num_lidar_pts"], num_radar_pts=p["num_radar_pts"])
 

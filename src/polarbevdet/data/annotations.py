@@ -267,16 +267,23 @@ def devkit_velocity(first_center: np.ndarray, first_time_us: np.ndarray, last_ce
     """The devkit's `box_velocity(token)[:2]` of N annotations (spec §2.4). Shape N, 2.
 
     first = the previous annotation (prev) if there is one, else the annotation itself; last = next, else itself;
-    centres (N, 3) in m, times (N,) the µs timestamps of their samples. Centred difference when both neighbours
-    exist (time limit 3.0 s), one-sided otherwise (1.5 s); a strictly larger time difference, or no neighbour, is NaN.
+    centres (N, 3) in m (or only their x, y: (N, 2)), times (N,) the µs timestamps of their samples. Centred
+    difference when both neighbours exist (time limit 3.0 s), one-sided otherwise (1.5 s); a strictly larger time
+    difference, or no neighbour, is NaN.
     """
-    pos_diff = last_center - first_center  # N, 3
+    vel = last_center[:, :2] - first_center[:, :2]  # N, 2  the position difference, divided in place below
     # 1e-6 * timestamp in float64, each converted before subtracting (as the devkit does).
-    time_diff = 1e-6 * last_time_us.astype(np.float64) - 1e-6 * first_time_us.astype(np.float64)
-    limit = np.where(has_prev & has_next, 2.0 * VELOCITY_MAX_TIME_DIFF, VELOCITY_MAX_TIME_DIFF)
+    time_diff = last_time_us.astype(np.float64)
+    time_diff *= 1e-6
+    first_s = first_time_us.astype(np.float64)
+    first_s *= 1e-6
+    time_diff -= first_s
+    del first_s
+    too_long = np.where(has_prev & has_next, time_diff > 2.0 * VELOCITY_MAX_TIME_DIFF,
+                        time_diff > VELOCITY_MAX_TIME_DIFF)
     with np.errstate(divide="ignore", invalid="ignore"):
-        vel = pos_diff[:, :2] / time_diff[:, None]
-    vel[(~has_prev & ~has_next) | (time_diff > limit)] = np.nan
+        vel /= time_diff[:, None]
+    vel[(~has_prev & ~has_next) | too_long] = np.nan
     return vel
 
 

@@ -210,17 +210,20 @@ def scatter_cameras(s: int, slot: np.ndarray, *, paths: Sequence[str], sd_tokens
         out[slot] = values
         return out.reshape(s, _NC, *tail)
 
+    def strings(values: Sequence[str]) -> np.ndarray:  # as bytes_array of all slots, with "" where absent
+        present = bytes_array(values)
+        out = np.zeros(s * _NC, dtype=present.dtype)
+        out[slot] = present
+        return out.reshape(s, _NC)
+
     present = np.zeros(s * _NC, dtype=bool)
     present[slot] = True
-    all_paths, all_tokens = [""] * (s * _NC), [""] * (s * _NC)
-    for k, p, t in zip(slot.tolist(), paths, sd_tokens):
-        all_paths[k], all_tokens[k] = p, t
     return {"cam_present": present.reshape(s, _NC), "cam_timestamp": fill(timestamps, (), np.int64, 0),
             "cam_intrinsics": fill(intrinsics, (3, 3), np.float64, 0.0),
             "cam_ego_T_cam": fill(ego_T_cam, (4, 4), np.float64, np.eye(4)),
             "cam_global_T_ego": fill(global_T_ego, (4, 4), np.float64, np.eye(4)),
             "cam_width": fill(width, (), np.int32, 0), "cam_height": fill(height, (), np.int32, 0),
-            "cam_path": bytes_array(all_paths, (s, _NC)), "cam_sd_token": bytes_array(all_tokens, (s, _NC))}
+            "cam_path": strings(paths), "cam_sd_token": strings(sd_tokens)}
 
 
 # -- columns -> records ---------------------------------------------------------------------------------------

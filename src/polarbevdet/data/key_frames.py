@@ -115,7 +115,7 @@ class KeyFrameTables:
         heights = list(map(attrgetter("height"), recs))
         if min(widths, default=0) < 0 or min(heights, default=0) < 0:
             return None
-        ep_pos = {t: i for i, t in enumerate(map(attrgetter("token"), self.ego_pose))}
+        ep_pos = dict(zip(map(attrgetter("token"), self.ego_pose), range(len(self.ego_pose))))
         ep_rows = list(map(ep_pos.get, map(attrgetter("ego_pose_token"), recs)))
         if None in ep_rows:
             return None  # a dangling ego_pose token
@@ -126,13 +126,13 @@ class KeyFrameTables:
                                   3 * k).reshape(k, 3)
         if not (np.isfinite(rotation).all() and np.isfinite(translation).all()):
             return None
-        cs_index, cs_table = tables.index("calibrated_sensor"), tables.table("calibrated_sensor")
+        cs_index = tables.index("calibrated_sensor")
         tokens = list(map(attrgetter("token"), recs))
         return KeyFrames(
             slots=flat.tolist(), tokens=tokens, filenames=list(map(attrgetter("filename"), recs)),
             timestamps=list(map(attrgetter("timestamp"), recs)), widths=widths, heights=heights,
-            calibrated_sensor=list(map(cs_table.__getitem__,
-                                       map(cs_index.__getitem__, map(attrgetter("calibrated_sensor_token"), recs)))),
+            calibrated_sensor_rows=np.fromiter(map(cs_index.__getitem__, map(attrgetter("calibrated_sensor_token"), recs)),
+                                               dtype=np.int64, count=k),
             ego_rotation=rotation, ego_translation=translation, what=_Labels("sample_data", tokens),
             ego_what=_Labels("ego_pose", [p.token for p in poses]))
 

@@ -192,7 +192,7 @@ class KeyFrames:
     timestamps: list[int]  # K µs
     widths: list[int]  # K pixels (0 when absent)
     heights: list[int]  # K
-    calibrated_sensor: list[dict]  # K records of table calibrated_sensor
+    calibrated_sensor_rows: np.ndarray  # K  int64 rows of table calibrated_sensor
     ego_rotation: np.ndarray  # K, 4  w, x, y, z (finite)
     ego_translation: np.ndarray  # K, 3
     what: Any  # what[k]: 'table sample_data: record TOKEN' (for messages)
@@ -217,8 +217,9 @@ def _key_frames(tables: NuScenesTables, sel: Selection, check_files: bool) -> Ke
                 continue
             flat.append(sd)
             slots.append(base + slot)
-    cs_recs = _follow_all(tables, flat, "calibrated_sensor_token", "calibrated_sensor")
-    ep_recs = _follow_all(tables, flat, "ego_pose_token", "ego_pose")
+    cs_rows = _follow_all(tables, flat, "calibrated_sensor_token", "calibrated_sensor")
+    ep_table = tables.table("ego_pose")
+    ep_recs = [ep_table[i] for i in _follow_all(tables, flat, "ego_pose_token", "ego_pose")]
     what, ep_what = _Names("sample_data", flat), _Names("ego_pose", ep_recs)
     stamps = _values(tables, "sample_data", flat, "timestamp")
     widths = [w or 0 for w in map(dict.get, flat, repeat("width"))]
@@ -233,7 +234,8 @@ def _key_frames(tables: NuScenesTables, sel: Selection, check_files: bool) -> Ke
         raise UserError(f"{what[k]} fields 'width'/'height' = {(widths[k], heights[k])!r}: expected pixels (int)")
     return KeyFrames(
         slots=slots, tokens=[sd["token"] for sd in flat], filenames=_values(tables, "sample_data", flat, "filename"),
-        timestamps=stamps, widths=widths, heights=heights, calibrated_sensor=cs_recs,
+        timestamps=stamps, widths=widths, heights=heights,
+        calibrated_sensor_rows=np.asarray(cs_rows, dtype=np.int64).reshape(-1),
         ego_rotation=_float_rows(_values(tables, "ego_pose", ep_recs, "rotation"), 4, ep_what, "rotation"),
         ego_translation=_float_rows(_values(tables, "ego_pose", ep_recs, "translation"), 3, ep_what, "translation"),
         what=what, ego_what=ep_what)
@@ -324,11 +326,12 @@ def _values(tables: NuScenesTables, table: str, records: list[dict], field: str)
         return [tables.field(table, r, field) for r in records]
 
 
-def _follow_all(tables: NuScenesTables, records: list[dict], field: str, target: str) -> list[dict]:
-    """`tables.follow` for many records at once (one dict lookup each; the slow path names the bad one)."""
-    index, rows = tables.index(target), tables.table(target)
-    try:  # C-level passes
-        return list(map(rows.__getitem__, map(index.__getitem__, map(itemgetter(field), records))))
+def _follow_all(tables: NuScenesTables, records: list[dict], field: str, target: str) -> list[int]:
+    """`tables.follow` for many records at once: the rows of table `target` they name (one dict lookup each; the
+    slow path names the bad one)."""
+    index = tables.index(target)
+    try:  # a C-level pass
+        return list(map(index.__getitem__, map(itemgetter(field), records)))
     except (KeyError, TypeError):
         for r in records:
             tables.follow("sample_data", r, field, target)
@@ -416,12 +419,12 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
     kf = fast(tables, sel, check_files) if fast is not None else None
     if kf is None:  # the general path: dict tables, every problem named
         kf = _key_frames(tables, sel, check_files)
-    slots, cs_recs, what = kf.slots, kf.calibrated_sensor, kf.what
+    slots, what = kf.slots, kf.what
 
     # Calibration: one record per sensor and scene (or log), shared by many sample_data -> convert once.
-    cs_pos: dict[int, int] = {}
-    cs_of = [cs_pos.setdefault(id(c), len(cs_pos)) for c in cs_recs]  # K  index into the unique records
-    cs_uniq = list({id(c): c for c in cs_recs}.values())
+    cs_rows, cs_of_a = np.unique(kf.calibrated_sensor_rows, return_inverse=True)  # cs_of_a: K  into the unique ones
+    cs_table = tables.table("calibrated_sensor")
+    cs_uniq = [cs_table[i] for i in cs_rows.tolist()]
     cs_what = _Names("calibrated_sensor", cs_uniq)
     ego_T_sensor_u = _transforms(
         _rotations(_float_rows([tables.field("calibrated_sensor", c, "rotation") for c in cs_uniq], 4, cs_what,
@@ -434,7 +437,8 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
                  for k, nm in enumerate(names)]
     stamps, widths, heights = kf.timestamps, kf.widths, kf.heights
     intr_u = np.zeros((len(cs_uniq), 3, 3))
-    cam_u = sorted({cs_of[k] for k, s in enumerate(slots) if s % NUM_SLOTS})
+    slots_a = np.asarray(slots, dtype=np.int64)
+    cam_u = np.unique(cs_of_a[slots_a % NUM_SLOTS != 0]).tolist()
     if cam_u:
         ks = [cs_uniq[i].get("camera_intrinsic") for i in cam_u]
         try:
@@ -457,13 +461,11 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
     bar.advance()
 
     # Key-frame ego pose per sample = that of its LIDAR_TOP record (the first of each row).
-    starts = np.searchsorted(np.asarray(slots, dtype=np.int64) // NUM_SLOTS, np.arange(n + 1))
+    starts = np.searchsorted(slots_a // NUM_SLOTS, np.arange(n + 1))
     key_pose = global_T_ego[starts[:-1]] if n else np.zeros((0, 4, 4))
     tokens = [r["token"] for r in sel.sample_recs]
-    slots_a = np.asarray(slots, dtype=np.int64)
     k0 = starts[:-1]  # the LIDAR_TOP record of each sample
     cam_k = np.flatnonzero(slots_a % NUM_SLOTS != 0)
-    cs_of_a = np.asarray(cs_of, dtype=np.int64)
     sd_tok = kf.tokens
     k0l, cam_kl = k0.tolist(), cam_k.tolist()
     recs = sel.sample_recs

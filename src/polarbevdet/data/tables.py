@@ -16,6 +16,8 @@ import os
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
+import numpy as np
+
 from polarbevdet.data.classes import TABLE_NAMES
 from polarbevdet.data.table_schema import decode_table
 from polarbevdet.errors import UserError
@@ -78,10 +80,28 @@ def all_plain_relative(names: list[Any]) -> bool:
     text = "\n" + "\n".join(names) + "\n"
     if text.count("\n") != len(names) + 1:
         return all(map(is_plain_relative, names))  # a newline inside a name
-    bad = ("\n\n", "\n.", "\n/", "\n\\", "/\n", "/.", "//", "\\", "\x00")
-    if any(b in text for b in bad):
+    try:
+        data = text.encode("utf-8")  # bytes below 0x80 are the ASCII characters themselves
+    except UnicodeEncodeError:  # a lone surrogate
+        return all(map(is_plain_relative, names))
+    # empty, '.' or '/' first, '/' last, '/.' or '//' inside: a '\n' or '/' followed by a '\n', '/' or '.'
+    if "\\" in text or "\x00" in text or _separator_pair(data):
         return False
     return ":" not in text or all(n[1:2] != ":" for n in names)  # no drive letter
+
+
+PAIR_BLOCK = 1 << 20  # bytes per step of `_separator_pair` (its temporaries stay in the cache)
+
+
+def _separator_pair(data: bytes) -> bool:
+    """Whether a '\n' or '/' in `data` is followed by a '\n', '/' or '.' (numpy, block by block)."""
+    a = np.frombuffer(data, dtype=np.uint8)
+    for lo in range(0, max(a.size - 1, 0), PAIR_BLOCK):
+        x = a[lo:lo + PAIR_BLOCK + 1]
+        sep = (x == 10) | (x == 47)
+        if (sep[:-1] & (sep[1:] | (x[1:] == 46))).any():
+            return True
+    return False
 
 
 def check_relative_name(relative: Any, what: str | Callable[[], str], *, dataroot: str | os.PathLike = "") -> str:
