@@ -176,7 +176,7 @@ def timed(owner, name, label):
         phases[label] = [old[0] + time.perf_counter() - w, old[1] + time.process_time() - c]
         return out
     setattr(owner, name, wrapper)
-timed(P.KeyFrameTables, "read", "parent: sample_data + ego_pose as typed records (msgspec)")
+timed(P.KeyFrameTables, "read", "parent: sample_data + ego_pose as columns (text level)")
 timed(P, "load_tables_with_progress", "parent: the other 10 tables as dicts (msgspec under the schema)")
 timed(AC.AnnotationColumnsLoader, "result", "parent: its chunks of sample_annotation + joins (waits for the child)")
 timed(P, "sample_arrays", "parent: per-sample columns (cameras, poses)")

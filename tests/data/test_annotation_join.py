@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from polarbevdet.data.annotation_join import KeyIndex, hex_tokens
-from polarbevdet.data.annotation_parse import hex_keys
+from polarbevdet.data.table_text import hex_keys
 
 
 def test_hex_keys_are_one_to_one_and_ordered():

@@ -26,10 +26,11 @@ from typing import Any
 import numpy as np
 
 from polarbevdet.data.annotation_join import RACK_LABEL, AnnotationJoin, KeyIndex
-from polarbevdet.data.annotation_parse import chunk, chunk_bounds, decode_part
+from polarbevdet.data.annotation_parse import decode_part
 from polarbevdet.data.annotations import FlatAnnotations, devkit_velocity
 from polarbevdet.data.classes import DETECTION_CLASSES
-from polarbevdet.data.info_columns import CodedAnnotations, decode
+from polarbevdet.data.info_columns import decode
+from polarbevdet.data.table_text import chunk, chunk_bounds
 from polarbevdet.data.tables import NuScenesTables, gc_paused
 from polarbevdet.utils.forked import SharedBuffer, fork_allowed, kill_child, receive_message, send_message, spawn
 
@@ -117,17 +118,33 @@ class AnnotationColumns:
             rack_rotation=self.rotation[k],
         )
 
-    def select_coded(self, tables: NuScenesTables, order_tokens: list[str]) -> CodedAnnotations:
-        """`CodedAnnotations.from_flat(self.select(...))`, computed without a string per annotation."""
+    def select_coded(self, tables: NuScenesTables, order_tokens: list[str]) -> "SelectedAnnotations":
+        """`CodedAnnotations.from_flat(self.select(...))`, computed without a string per annotation; its large
+        columns are gathered when read (`SelectedAnnotations`)."""
         sel, d, _ = self._rows(tables, order_tokens)
-        attribute, attribute_vocab = _first_seen(self.attribute[d], self.attribute_vocab)
-        visibility, visibility_vocab = _first_seen(self.visibility[d], self.visibility_vocab)
-        return CodedAnnotations(
-            sample=sel[d], label=self.label[d].astype(np.int16), translation=self.translation[d],
-            size_wlh=self.size_wlh[d], rotation=self.rotation[d], velocity=self.velocity[d], attribute=attribute,
-            attribute_vocab=attribute_vocab, visibility=visibility, visibility_vocab=visibility_vocab,
-            num_lidar_pts=self.num_lidar_pts[d], num_radar_pts=self.num_radar_pts[d],
-            instance_token=_trimmed(self.instance_token[d]), token=_trimmed(self.token[d]))
+        return SelectedAnnotations(self, sel[d], d)
+
+
+class SelectedAnnotations:
+    """The fields of `CodedAnnotations` for rows `d` of `AnnotationColumns`. The small ones are computed at once; each
+    large one is gathered when it is read and not kept, so that a caller reading each once (`samples.gt_arrays`)
+    holds only the columns it still uses."""
+
+    def __init__(self, columns: AnnotationColumns, sample: np.ndarray, d: np.ndarray) -> None:
+        self._c, self._d = columns, d
+        self.sample = sample  # N int64  index into the requested samples (non-decreasing)
+        self.attribute, self.attribute_vocab = _first_seen(columns.attribute[d], columns.attribute_vocab)
+        self.visibility, self.visibility_vocab = _first_seen(columns.visibility[d], columns.visibility_vocab)
+
+    label = property(lambda self: self._c.label[self._d].astype(np.int16))
+    translation = property(lambda self: self._c.translation[self._d])
+    size_wlh = property(lambda self: self._c.size_wlh[self._d])
+    rotation = property(lambda self: self._c.rotation[self._d])
+    velocity = property(lambda self: self._c.velocity[self._d])
+    num_lidar_pts = property(lambda self: self._c.num_lidar_pts[self._d])
+    num_radar_pts = property(lambda self: self._c.num_radar_pts[self._d])
+    instance_token = property(lambda self: _trimmed(self._c.instance_token[self._d]))
+    token = property(lambda self: _trimmed(self._c.token[self._d]))
 
 
 def _first_seen(code: np.ndarray, vocab: list[str]) -> tuple[np.ndarray, list[str]]:

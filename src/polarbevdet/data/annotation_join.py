@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from polarbevdet.data.annotation_parse import hex_keys
+from polarbevdet.data.table_text import hex_keys
 from polarbevdet.data.annotations import RACK, instance_classes
 from polarbevdet.data.classes import ATTRIBUTE_SET, DETECTION_CLASSES
 from polarbevdet.data.info_columns import bytes_array

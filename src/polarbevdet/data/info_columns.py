@@ -95,6 +95,11 @@ def bytes_array(strings: Sequence[str], shape: tuple[int, ...] | None = None) ->
     return arr.reshape(shape) if shape is not None else arr
 
 
+def trimmed_bytes(arr: np.ndarray) -> np.ndarray:
+    """An 'S' array at the width `bytes_array` gives its strings (the longest one's, at least 1)."""
+    return arr.astype(f"S{max(1, int(np.char.str_len(arr).max(initial=0)))}")
+
+
 def codes(values: Sequence[str]) -> tuple[np.ndarray, list[str]]:
     """(int16 codes, vocabulary in first-seen order) of a string column."""
     vocab = list(dict.fromkeys(values))
@@ -199,9 +204,10 @@ def columns_from_records(samples: Sequence[SampleRecord]) -> InfoColumns:
     return InfoColumns(a, {"attribute": vocab_attr, "visibility": vocab_vis})
 
 
-def scatter_cameras(s: int, slot: np.ndarray, *, paths: Sequence[str], sd_tokens: Sequence[str],
-                    timestamps: np.ndarray, intrinsics: np.ndarray, ego_T_cam: np.ndarray, global_T_ego: np.ndarray,
-                    width: np.ndarray, height: np.ndarray) -> dict[str, np.ndarray]:
+def scatter_cameras(s: int, slot: np.ndarray, *, paths: Sequence[str] | np.ndarray,
+                    sd_tokens: Sequence[str] | np.ndarray, timestamps: np.ndarray, intrinsics: np.ndarray,
+                    ego_T_cam: np.ndarray, global_T_ego: np.ndarray, width: np.ndarray,
+                    height: np.ndarray) -> dict[str, np.ndarray]:
     """The `cam_*` columns (S, 6, ...) from K camera records at flat slots `slot` = sample * 6 + camera index;
     absent slots hold zeros, identity transforms and empty strings."""
     def fill(values: np.ndarray, tail: tuple[int, ...], dtype, empty) -> np.ndarray:
@@ -210,8 +216,8 @@ def scatter_cameras(s: int, slot: np.ndarray, *, paths: Sequence[str], sd_tokens
         out[slot] = values
         return out.reshape(s, _NC, *tail)
 
-    def strings(values: Sequence[str]) -> np.ndarray:  # as bytes_array of all slots, with "" where absent
-        present = bytes_array(values)
+    def strings(values: Sequence[str] | np.ndarray) -> np.ndarray:  # as bytes_array of all slots, "" where absent
+        present = trimmed_bytes(values) if isinstance(values, np.ndarray) else bytes_array(values)
         out = np.zeros(s * _NC, dtype=present.dtype)
         out[slot] = present
         return out.reshape(s, _NC)

@@ -1,49 +1,61 @@
-"""Fast path of the key frames for `prepare-data`: tables `sample_data` and `ego_pose` as typed records, no dicts.
+"""Fast path of the key frames for `prepare-data`: tables `sample_data` and `ego_pose` as columns, no dicts.
 
 `samples._key_frames` is the reference (dict tables, a one-line error for every malformed record). Here the two
-largest tables after `sample_annotation` (a third of a million records each on trainval) are decoded by msgspec
-into slotted structs under the schema of `table_schema` (every field present, of its JSON type; no other field;
-the ':' count proves no key repeats) — a third of the memory of dicts and no per-record Python code — and the
-key frames of the selected samples are picked and joined with C-level passes. The rule is the same: the last
-key-frame record of each (sample, channel) in table order, its calibration and the ego pose at its own timestamp.
-Whenever anything is unusual (a table the strict decode refuses, a repeated token, a dangling reference, a sample
-without its LIDAR_TOP key frame, a missing camera when files are checked, a negative image size, a non-finite pose)
-the result is None and the caller takes the reference path, which gives the same result or names the problem
-(tests/data/test_key_frames.py).
+largest tables after `sample_annotation` (a third of a million records each on the bench, ten times that on
+trainval) are read at the text level (`table_text`), in chunks of whole records: msgspec checks every record
+under the schema of `table_schema` (every field present, of its JSON type; no other field) and gives the numbers,
+numpy reads the tokens (32 lowercase hex digits, as numeric keys) and the file names from the text. Only the key
+frames keep their columns; no Python object is made per record. The key frames of the selected samples are then
+picked and joined with sorted keys (`annotation_join.KeyIndex`). The rule is the reference's: the last key-frame
+record of each (sample, channel) in table order, its calibration and the ego pose at its own timestamp.
+Whenever anything is unusual (a table the strict decode refuses, a token that is not hex, a repeated token, a
+dangling reference, a sample without its LIDAR_TOP key frame, a missing camera when files are checked, a negative
+image size, a non-finite pose, a file name that is not plain) the result is None and the caller takes the
+reference path, which gives the same result or names the problem (tests/data/test_key_frames.py).
 """
 
 from __future__ import annotations
 
 import mmap
 from dataclasses import dataclass
-from itertools import chain, compress, repeat
+from itertools import chain
 from operator import attrgetter
 from pathlib import Path
+from typing import Callable
+
 import msgspec
 import numpy as np
 
+from polarbevdet.data.annotation_join import KeyIndex, hex_tokens
 from polarbevdet.data.samples import NUM_SLOTS, KeyFrames, Selection
-from polarbevdet.data.tables import NuScenesTables
-from polarbevdet.utils.strict_json import count_colons
+from polarbevdet.data.table_text import TableText, chunk, chunk_bounds, hex_keys
+from polarbevdet.data.tables import NuScenesTables, all_plain_relative
+
+SAMPLE_DATA_FIELDS = ("token", "sample_token", "ego_pose_token", "calibrated_sensor_token", "timestamp", "fileformat",
+                      "is_key_frame", "height", "width", "filename", "prev", "next")
+_SAMPLE_DATA_TEXT = ("token", "sample_token", "ego_pose_token", "calibrated_sensor_token", "fileformat", "filename",
+                     "prev", "next")
+EGO_POSE_FIELDS = ("token", "timestamp", "rotation", "translation")
+CHUNK_BYTES = 16 << 20  # text per scan: its numpy temporaries stay small
 
 
 class _SampleData(msgspec.Struct, gc=False, forbid_unknown_fields=True):
-    token: str
-    sample_token: str
-    ego_pose_token: str
-    calibrated_sensor_token: str
+    token: msgspec.Raw
+    sample_token: msgspec.Raw
+    ego_pose_token: msgspec.Raw
+    calibrated_sensor_token: msgspec.Raw
     timestamp: int
-    fileformat: str
+    fileformat: msgspec.Raw
     is_key_frame: bool
     height: int
     width: int
-    filename: str
-    prev: str
-    next: str
+    filename: msgspec.Raw
+    prev: msgspec.Raw
+    next: msgspec.Raw
 
 
 class _EgoPose(msgspec.Struct, gc=False, forbid_unknown_fields=True):
-    token: str
+    token: msgspec.Raw
     timestamp: int
     rotation: tuple[float, float, float, float]
     translation: tuple[float, float, float]
@@ -52,56 +64,134 @@ class _EgoPose(msgspec.Struct, gc=False, forbid_unknown_fields=True):
 class _Labels:
     """Lazy 'table T: record TOKEN' labels for messages."""
 
-    def __init__(self, table: str, tokens: list[str]) -> None:
+    def __init__(self, table: str, tokens: np.ndarray) -> None:
         self.table, self.tokens = table, tokens
 
     def __getitem__(self, k: int) -> str:
-        return f"table {self.table}: record {self.tokens[k]}"
+        return f"table {self.table}: record {self.tokens[k].decode()}"
 
 
-def _decode(path: Path, record: type) -> list | None:
-    """The records of one table under `record`, or None (unreadable, refused, a repeated key or token). The text
-    is memory-mapped (the page cache's own pages, no copy of a 100 MB file)."""
+def _chunks(path: Path, read: Callable[[TableText], dict | None], fields: tuple[str, ...],
+            text_fields: tuple[str, ...]) -> dict[str, np.ndarray] | None:
+    """`read` of each chunk of whole records of the table at `path`, its columns concatenated; None when the file
+    cannot be mapped or any chunk is refused. The text is a private memory map (the page cache's pages; patched
+    in place where the chunks are cut)."""
     try:
-        with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
-            recs = msgspec.json.decode(data, type=list[record])
-            colons = count_colons(data)
-    except (OSError, ValueError, msgspec.DecodeError, msgspec.ValidationError, RecursionError):
-        return None  # unreadable or empty (cannot be mapped), refused: the strict reader names it
-    if colons != len(record.__struct_fields__) * len(recs):
-        return None  # a repeated key, or a ':' inside a string: the strict reader decides
-    if len(set(map(attrgetter("token"), recs))) != len(recs):
+        with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_COPY) as data:
+            bounds = chunk_bounds(data, max(1, len(data) // CHUNK_BYTES))
+            if bounds is None:
+                return None
+            parts = []
+            for j in range(len(bounds) - 1):
+                text = TableText.scan(chunk(data, bounds, j), fields, text_fields)
+                parts.append(read(text) if text is not None else None)
+                del text
+                if parts[-1] is None:
+                    return None
+    except (OSError, ValueError):
+        return None  # unreadable or empty (cannot be mapped): the strict reader names it
+    return {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+
+
+def _sample_data_chunk(text: TableText) -> dict[str, np.ndarray] | None:
+    """The columns of one chunk of sample_data: every token's key (uniqueness), the key frames' fields."""
+    numbers = np.empty((text.n, 4), dtype=np.int64)  # timestamp, is_key_frame, height, width
+
+    def take(recs: list, rows: slice) -> None:
+        numbers[rows] = np.fromiter(chain.from_iterable(map(attrgetter("timestamp", "is_key_frame", "height", "width"),
+                                                            recs)), dtype=np.int64, count=4 * len(recs)).reshape(-1, 4)
+
+    if not text.decode(_SampleData, take):
         return None
-    return recs
+    if any(text.strings(f) is None for f in ("fileformat", "prev", "next")):
+        return None  # strings, as the schema says (their values are not used)
+    tokens = {f: text.tokens(f) for f in ("token", "sample_token", "ego_pose_token", "calibrated_sensor_token")}
+    names = text.strings("filename")
+    if names is None or any(t is None for t in tokens.values()):
+        return None
+    key = numbers[:, 1] != 0
+    first, size = names[0][key], names[1][key]
+    return {"token_key": tokens["token"][0], "key_digits": tokens["token"][1][key],
+            **{f"{f}_key": tokens[f][0][key] for f in ("sample_token", "ego_pose_token", "calibrated_sensor_token")},
+            "timestamp": numbers[key, 0], "height": numbers[key, 2], "width": numbers[key, 3],
+            "filename": _string_array(text, first, size)}
+
+
+def _string_array(text: TableText, first: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """The strings at `first` of lengths `size` (UTF-8, no NUL: JSON has none raw) as one 'S' array."""
+    width = max(1, int(size.max(initial=0)))
+    out = np.zeros(len(first), dtype=f"S{width}")
+    near_end = first + width > text.a.size  # whose window would leave the text
+    inside = np.flatnonzero(~near_end)
+    if inside.size:
+        chars = text.window(width)[first[inside]]  # K, width
+        chars[np.arange(width) >= size[inside, None]] = 0
+        out[inside] = chars.view(f"S{width}").reshape(-1)
+    for k in np.flatnonzero(near_end).tolist():
+        out[k] = text.a[first[k]:first[k] + size[k]].tobytes()
+    return out
+
+
+def _ego_pose_chunk(text: TableText) -> dict[str, np.ndarray] | None:
+    poses = np.empty((text.n, 7))  # rotation w, x, y, z; translation
+
+    def take(recs: list, rows: slice) -> None:
+        nested = chain.from_iterable(map(attrgetter("rotation", "translation"), recs))
+        poses[rows] = np.fromiter(chain.from_iterable(nested), dtype=np.float64, count=7 * len(recs)).reshape(-1, 7)
+
+    if not text.decode(_EgoPose, take):
+        return None
+    tokens = text.tokens("token")
+    if tokens is None:
+        return None
+    return {"token_key": tokens[0], "token_digits": tokens[1], "rotation": poses[:, :4], "translation": poses[:, 4:]}
 
 
 @dataclass
 class KeyFrameTables:
-    """Tables sample_data and ego_pose as typed records (`read`), and the key frames of a selection from them."""
+    """Tables sample_data (its key-frame records) and ego_pose as columns (`read`), and the key frames of a
+    selection from them."""
 
-    sample_data: list[_SampleData]
-    ego_pose: list[_EgoPose]
+    sample_data: dict[str, np.ndarray]  # token_key (all records); the key frames' key_digits, *_key, numbers, filename
+    ego_pose: KeyIndex  # by token
+    ego_digits: np.ndarray  # E, 32  uint8
+    ego_rotation: np.ndarray  # E, 4
+    ego_translation: np.ndarray  # E, 3
 
     @classmethod
     def read(cls, table_dir: str | Path) -> "KeyFrameTables | None":
         """Both tables of `table_dir`, or None when either is not as the module docstring says."""
-        sample_data = _decode(Path(table_dir) / "sample_data.json", _SampleData)
-        ego_pose = _decode(Path(table_dir) / "ego_pose.json", _EgoPose) if sample_data is not None else None
-        return cls(sample_data, ego_pose) if ego_pose is not None else None
+        sample_data = _chunks(Path(table_dir) / "sample_data.json", _sample_data_chunk, SAMPLE_DATA_FIELDS,
+                              _SAMPLE_DATA_TEXT)
+        if sample_data is None or not KeyIndex(sample_data.pop("token_key")).unique:
+            return None  # a repeated sample_data token
+        ego = _chunks(Path(table_dir) / "ego_pose.json", _ego_pose_chunk, EGO_POSE_FIELDS, ("token",))
+        if ego is None:
+            return None
+        ego_pose = KeyIndex(ego["token_key"])
+        if not ego_pose.unique:
+            return None
+        return cls(sample_data, ego_pose, ego["token_digits"], ego["rotation"], ego["translation"])
 
     def key_frames(self, tables: NuScenesTables, sel: Selection, check_files: bool) -> KeyFrames | None:
-        """`samples._key_frames(tables, sel, check_files)` from the typed records, or None (module docstring)."""
-        n = len(sel.sample_recs)
-        key = list(compress(self.sample_data, map(attrgetter("is_key_frame"), self.sample_data)))
-        sample_tokens = list(map(attrgetter("sample_token"), key))
-        rows = np.fromiter(map(sel.row_of.get, sample_tokens, repeat(-1)), dtype=np.int64, count=len(key))
-        if not all(map(sel.sample_index.__contains__, (sample_tokens[i] for i in np.flatnonzero(rows < 0)))):
-            return None  # a dangling sample token
-        slot_code = {t: (-1 if s is None else s) for t, s in sel.cs_slot.items()}  # -1: not a key-frame sensor
-        cs_tokens = list(map(attrgetter("calibrated_sensor_token"), key))
-        slots = np.fromiter(map(slot_code.get, cs_tokens, repeat(-2)), dtype=np.int64, count=len(key))
-        if (slots == -2).any():
-            return None  # a dangling calibrated_sensor token
+        """`samples._key_frames(tables, sel, check_files)` from the columns, or None (module docstring)."""
+        n, sd = len(sel.sample_recs), self.sample_data
+        sample_table = tables.table("sample")
+        sample_tokens = hex_tokens([s["token"] for s in sample_table])
+        cs_table = tables.table("calibrated_sensor")
+        cs_tokens = hex_tokens([c["token"] for c in cs_table])
+        if sample_tokens is None or cs_tokens is None:
+            return None
+        samples, sensors = KeyIndex(hex_keys(sample_tokens)), KeyIndex(hex_keys(cs_tokens))
+        at = samples.find(sd["sample_token_key"])  # K  position in table sample
+        cs_row = sensors.find(sd["calibrated_sensor_token_key"])  # K  row of table calibrated_sensor
+        if not (samples.unique and sensors.unique) or (at < 0).any() or (cs_row < 0).any():
+            return None  # a dangling sample or calibrated_sensor token
+        row_of = np.full(len(sample_table), -1, dtype=np.int64)  # table position -> selected row
+        row_of[[sel.sample_index[t] for t in sel.row_of]] = list(sel.row_of.values())
+        slot_of = np.array([-1 if sel.cs_slot[c["token"]] is None else sel.cs_slot[c["token"]] for c in cs_table],
+                           dtype=np.int64).reshape(-1)  # -1: not a key-frame sensor
+        rows, slots = row_of[at], slot_of[cs_row]
         use = np.flatnonzero((rows >= 0) & (slots >= 0))
         picked = np.full(n * NUM_SLOTS, -1, dtype=np.int64)
         np.maximum.at(picked, rows[use] * NUM_SLOTS + slots[use], use)  # the last key frame of a channel wins
@@ -110,29 +200,21 @@ class KeyFrameTables:
         if check_files and (picked < 0).any():
             return None  # a camera is missing
         flat = np.flatnonzero(picked >= 0)  # row-major, slot order
-        recs = list(map(key.__getitem__, picked[flat].tolist()))
-        widths = list(map(attrgetter("width"), recs))
-        heights = list(map(attrgetter("height"), recs))
-        if min(widths, default=0) < 0 or min(heights, default=0) < 0:
+        k = picked[flat]
+        if (sd["width"][k] < 0).any() or (sd["height"][k] < 0).any():
             return None
-        ep_pos = dict(zip(map(attrgetter("token"), self.ego_pose), range(len(self.ego_pose))))
-        ep_rows = list(map(ep_pos.get, map(attrgetter("ego_pose_token"), recs)))
-        if None in ep_rows:
+        pose = self.ego_pose.find(sd["ego_pose_token_key"][k])
+        if (pose < 0).any():
             return None  # a dangling ego_pose token
-        poses = list(map(self.ego_pose.__getitem__, ep_rows))
-        k = len(recs)
-        rotation = np.fromiter(chain.from_iterable(map(attrgetter("rotation"), poses)), np.float64, 4 * k).reshape(k, 4)
-        translation = np.fromiter(chain.from_iterable(map(attrgetter("translation"), poses)), np.float64,
-                                  3 * k).reshape(k, 3)
+        rotation, translation = self.ego_rotation[pose], self.ego_translation[pose]
         if not (np.isfinite(rotation).all() and np.isfinite(translation).all()):
             return None
-        cs_index = tables.index("calibrated_sensor")
-        tokens = list(map(attrgetter("token"), recs))
+        filenames = sd["filename"][k]
+        if not all_plain_relative(filenames):
+            return None  # the reference normalises it (or names it)
+        tokens = sd["key_digits"][k].view("S32").reshape(-1)
         return KeyFrames(
-            slots=flat.tolist(), tokens=tokens, filenames=list(map(attrgetter("filename"), recs)),
-            timestamps=list(map(attrgetter("timestamp"), recs)), widths=widths, heights=heights,
-            calibrated_sensor_rows=np.fromiter(map(cs_index.__getitem__, map(attrgetter("calibrated_sensor_token"), recs)),
-                                               dtype=np.int64, count=k),
-            ego_rotation=rotation, ego_translation=translation, what=_Labels("sample_data", tokens),
-            ego_what=_Labels("ego_pose", [p.token for p in poses]))
-
+            slots=flat, tokens=tokens, filenames=filenames, timestamps=sd["timestamp"][k], widths=sd["width"][k],
+            heights=sd["height"][k], calibrated_sensor_rows=cs_row[k], ego_rotation=rotation,
+            ego_translation=translation, what=_Labels("sample_data", tokens),
+            ego_what=_Labels("ego_pose", self.ego_digits[pose].view("S32").reshape(-1)))

@@ -105,6 +105,7 @@ def prepare_data(
             for name, scenes in split_scenes.items():
                 wanted = set(scenes)
                 parts[name] = base.subset([i for i, sc in enumerate(base.scene_names) if sc in wanted])
+            del base  # its memory serves the GT
             if not any(part.tokens for part in parts.values()):
                 raise UserError(f"every requested split is empty ({', '.join(parts)}): no key frame of their scenes "
                                 f"in {dataroot_abs} ({version}); nothing written")
@@ -113,13 +114,14 @@ def prepare_data(
                 writers = {name: InfoWriter(info_path(tmp, name)) for name in parts}
                 try:
                     for name, part in parts.items():
-                        writers[name].add(part.arrays)
+                        writers[name].add(part.arrays)  # freed once written: the writer holds the only reference
+                    keys = {name: (part.tokens, part.key_pose) for name, part in parts.items()}
+                    del parts
                     columns = loader.result(tables)  # the GT last: the child may still be decoding sample_annotation
                     splits_ = {}
-                    for name, part in parts.items():  # each column is written while the next ones are computed
-                        box_arrays, vocab = gt_arrays(tables, part.tokens, part.key_pose, columns,
-                                                      sink=writers[name].add)
-                        splits_[name] = InfoColumns({**part.arrays, **box_arrays}, vocab)
+                    for name, (tokens, key_pose) in keys.items():  # columns written while the next are computed
+                        box_arrays, vocab = gt_arrays(tables, tokens, key_pose, columns, sink=writers[name].add)
+                        splits_[name] = InfoColumns(box_arrays, vocab)  # the summary's columns (gt_arrays)
                     del columns
                     for name, split in splits_.items():
                         meta = {"split": name, "version": version, "dataroot": dataroot_abs,

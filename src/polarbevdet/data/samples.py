@@ -36,7 +36,7 @@ if TYPE_CHECKING:  # the columnar fast path is optional
     from polarbevdet.data.annotation_columns import AnnotationColumns
 from polarbevdet.data.classes import CAMERA_CHANNELS, LIDAR_CHANNEL
 from polarbevdet.data.info_columns import (NUM_CAMERAS, CodedAnnotations, InfoColumns, RecordBuilder, bytes_array,
-                                          scatter_cameras)
+                                          decode, scatter_cameras, trimmed_bytes)
 from polarbevdet.data.records import SampleRecord
 from polarbevdet.data.tables import NuScenesTables, all_plain_relative, check_relative_name, gc_paused
 from polarbevdet.errors import UserError
@@ -183,15 +183,15 @@ def _picked(tables: NuScenesTables, sel: Selection) -> list[dict | None]:
 @dataclass
 class KeyFrames:
     """The key-frame sample_data records of the selected samples (one per sample and sensor slot, row-major) with
-    their calibration and the ego pose at their own timestamp; `key_frames.KeyFrameTables.key_frames` builds the
-    same from typed records."""
+    their calibration and the ego pose at their own timestamp, as columns; `key_frames.KeyFrameTables.key_frames`
+    builds the same from the text of the tables."""
 
-    slots: list[int]  # K  row * 7 + slot (SENSOR_SLOTS)
-    tokens: list[str]  # K sample_data tokens
-    filenames: list[str]  # K as in the table
-    timestamps: list[int]  # K µs
-    widths: list[int]  # K pixels (0 when absent)
-    heights: list[int]  # K
+    slots: np.ndarray  # K  int64  row * 7 + slot (SENSOR_SLOTS), increasing
+    tokens: np.ndarray  # K  'S' sample_data tokens
+    filenames: np.ndarray  # K  'S' (UTF-8) normalised by `tables.check_relative_name`
+    timestamps: np.ndarray  # K  int64 µs
+    widths: np.ndarray  # K  int64 pixels (0 when absent)
+    heights: np.ndarray  # K  int64
     calibrated_sensor_rows: np.ndarray  # K  int64 rows of table calibrated_sensor
     ego_rotation: np.ndarray  # K, 4  w, x, y, z (finite)
     ego_translation: np.ndarray  # K, 3
@@ -232,13 +232,21 @@ def _key_frames(tables: NuScenesTables, sel: Selection, check_files: bool) -> Ke
         k = next(k for k, (w, h) in enumerate(zip(widths, heights))
                  if not (type(w) is int and type(h) is int and w >= 0 and h >= 0))
         raise UserError(f"{what[k]} fields 'width'/'height' = {(widths[k], heights[k])!r}: expected pixels (int)")
+    names = _values(tables, "sample_data", flat, "filename")
+    if not all_plain_relative(names):  # normalise the others (or name the bad one)
+        names = [check_relative_name(nm, lambda k=k: f"{what[k]} field 'filename'", dataroot=tables.dataroot)
+                 for k, nm in enumerate(names)]
     return KeyFrames(
-        slots=slots, tokens=[sd["token"] for sd in flat], filenames=_values(tables, "sample_data", flat, "filename"),
-        timestamps=stamps, widths=widths, heights=heights,
+        slots=np.asarray(slots, dtype=np.int64).reshape(-1), tokens=bytes_array([sd["token"] for sd in flat]),
+        filenames=bytes_array(names), timestamps=np.asarray(stamps, dtype=np.int64).reshape(-1),
+        widths=np.asarray(widths, dtype=np.int64).reshape(-1), heights=np.asarray(heights, dtype=np.int64).reshape(-1),
         calibrated_sensor_rows=np.asarray(cs_rows, dtype=np.int64).reshape(-1),
         ego_rotation=_float_rows(_values(tables, "ego_pose", ep_recs, "rotation"), 4, ep_what, "rotation"),
         ego_translation=_float_rows(_values(tables, "ego_pose", ep_recs, "translation"), 3, ep_what, "translation"),
         what=what, ego_what=ep_what)
+
+
+SUMMARY_COLUMNS = ("box_offsets", "box_label", "box_num_lidar_pts", "box_num_radar_pts")  # what a summary counts
 
 
 def gt_arrays(tables: NuScenesTables, tokens: list[str], key_global_T_ego: np.ndarray,
@@ -246,8 +254,9 @@ def gt_arrays(tables: NuScenesTables, tokens: list[str], key_global_T_ego: np.nd
               sink: Callable[[dict[str, np.ndarray]], None] | None = None,
               ) -> tuple[dict[str, np.ndarray], dict[str, list[str]]]:
     """The `box_*` info columns of the samples `tokens` (GT in each key-frame ego frame, vectorised over all
-    boxes) and the attribute / visibility vocabularies. `sink` is given each column as soon as it is computed,
-    in the order of the result (an `infos.InfoWriter` writes them meanwhile)."""
+    boxes) and the attribute / visibility vocabularies. With `sink`, each column goes to it as soon as it is
+    computed (in the order of the full result) and only SUMMARY_COLUMNS are returned: a column is freed once the
+    sink is done with it (`infos.InfoWriter` writes them while the next ones are computed)."""
     # sample-major; `tokens` are unique, so the samples are `tokens`
     fa = columns.select_coded(tables, tokens) if columns is not None else \
         CodedAnnotations.from_flat(load_annotations_flat(tables, tokens))
@@ -261,26 +270,33 @@ def gt_arrays(tables: NuScenesTables, tokens: list[str], key_global_T_ego: np.nd
         tok = fa.token[i].decode()
         raise UserError(f"table sample_annotation: record {tok}: translation {trans[i].tolist()}, size "
                         f"{size_wlh[i].tolist()}, rotation {rot[i].tolist()}: expected finite numbers and a rotation")
+    del norm
     arrays: dict[str, np.ndarray] = {}
 
     def emit(name: str, array: np.ndarray) -> None:
-        arrays[name] = array
+        if sink is None or name in SUMMARY_COLUMNS:
+            arrays[name] = array
         if sink is not None:
             sink({name: array})
 
     emit("box_offsets", np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
-    center_ego, yaw_ego, velocity_ego = _boxes_in_ego(key_global_T_ego, np.repeat(np.arange(len(tokens)), counts),
-                                                      trans, rot, vel)
-    emit("box_center_ego", center_ego)
+    ego = _boxes_in_ego(key_global_T_ego, np.repeat(np.arange(len(tokens)), counts), trans, rot, vel)
+    emit("box_center_ego", ego[0])
     emit("box_size_lwh", np.take(size_wlh, [1, 0, 2], axis=1))
-    emit("box_yaw_ego", yaw_ego)
-    emit("box_velocity_ego", velocity_ego)
-    for name, array in (("box_center_global", trans), ("box_rotation_global", rot), ("box_velocity_global", vel),
-                        ("box_label", fa.label), ("box_attribute", fa.attribute), ("box_visibility", fa.visibility),
-                        ("box_num_lidar_pts", fa.num_lidar_pts.astype(np.int32)),
-                        ("box_num_radar_pts", fa.num_radar_pts.astype(np.int32)),
-                        ("box_instance_token", fa.instance_token), ("box_token", fa.token)):
-        emit(name, array)
+    emit("box_yaw_ego", ego[1])
+    emit("box_velocity_ego", ego[2])
+    del ego, size_wlh  # each large column is dropped here once emitted (the sink may still hold it)
+    emit("box_center_global", trans)
+    emit("box_rotation_global", rot)
+    emit("box_velocity_global", vel)
+    del trans, rot, vel
+    emit("box_label", fa.label)
+    emit("box_attribute", fa.attribute)
+    emit("box_visibility", fa.visibility)
+    emit("box_num_lidar_pts", fa.num_lidar_pts.astype(np.int32))
+    emit("box_num_radar_pts", fa.num_radar_pts.astype(np.int32))
+    emit("box_instance_token", fa.instance_token)
+    emit("box_token", fa.token)
     return arrays, {"attribute": fa.attribute_vocab, "visibility": fa.visibility_vocab}
 
 
@@ -419,7 +435,6 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
     kf = fast(tables, sel, check_files) if fast is not None else None
     if kf is None:  # the general path: dict tables, every problem named
         kf = _key_frames(tables, sel, check_files)
-    slots, what = kf.slots, kf.what
 
     # Calibration: one record per sensor and scene (or log), shared by many sample_data -> convert once.
     cs_rows, cs_of_a = np.unique(kf.calibrated_sensor_rows, return_inverse=True)  # cs_of_a: K  into the unique ones
@@ -432,12 +447,8 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
         _float_rows([tables.field("calibrated_sensor", c, "translation") for c in cs_uniq], 3, cs_what, "translation"))
     global_T_ego = _transforms(_rotations(kf.ego_rotation, kf.ego_what, "rotation"), kf.ego_translation)
     names = kf.filenames
-    if not all_plain_relative(names):  # normalise the others (or name the bad one)
-        names = [check_relative_name(nm, lambda k=k: f"{what[k]} field 'filename'", dataroot=root)
-                 for k, nm in enumerate(names)]
-    stamps, widths, heights = kf.timestamps, kf.widths, kf.heights
     intr_u = np.zeros((len(cs_uniq), 3, 3))
-    slots_a = np.asarray(slots, dtype=np.int64)
+    slots_a = kf.slots
     cam_u = np.unique(cs_of_a[slots_a % NUM_SLOTS != 0]).tolist()
     if cam_u:
         ks = [cs_uniq[i].get("camera_intrinsic") for i in cam_u]
@@ -455,7 +466,7 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
 
     bar.advance()
     if check_files:
-        missing = [nm for nm in names if not os.path.isfile(os.path.join(root, nm))]
+        missing = [nm for nm in decode(names) if not os.path.isfile(os.path.join(root, nm))]
         if missing:
             raise _missing_files_error(root, missing, len(names))
     bar.advance()
@@ -467,24 +478,21 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
     k0 = starts[:-1]  # the LIDAR_TOP record of each sample
     cam_k = np.flatnonzero(slots_a % NUM_SLOTS != 0)
     sd_tok = kf.tokens
-    k0l, cam_kl = k0.tolist(), cam_k.tolist()
     recs = sel.sample_recs
     arrays: dict[str, np.ndarray] = {
         "sample_token": bytes_array(tokens), "scene_token": bytes_array([r["scene_token"] for r in recs]),
         "scene_name": bytes_array(sel.scene_names),
         "timestamp": np.array([r["timestamp"] for r in recs], dtype=np.int64).reshape(n),
         "prev": bytes_array([r["prev"] for r in recs]), "next": bytes_array([r["next"] for r in recs]),
-        "lidar_path": bytes_array([names[k] for k in k0l]),
-        "lidar_timestamp": np.array([stamps[k] for k in k0l], dtype=np.int64).reshape(n),
-        "lidar_sd_token": bytes_array([sd_tok[k] for k in k0l]),
+        "lidar_path": trimmed_bytes(names[k0]), "lidar_timestamp": kf.timestamps[k0].reshape(n),
+        "lidar_sd_token": trimmed_bytes(sd_tok[k0]),
         "ego_T_lidar": ego_T_sensor_u[cs_of_a[k0]].reshape(n, 4, 4), "global_T_ego": key_pose.reshape(n, 4, 4),
         **scatter_cameras(
             n, (slots_a[cam_k] // NUM_SLOTS) * NUM_CAMERAS + slots_a[cam_k] % NUM_SLOTS - 1,
-            paths=[names[k] for k in cam_kl], sd_tokens=[sd_tok[k] for k in cam_kl],
-            timestamps=np.array([stamps[k] for k in cam_kl], dtype=np.int64).reshape(-1),
+            paths=names[cam_k], sd_tokens=sd_tok[cam_k], timestamps=kf.timestamps[cam_k],
             intrinsics=intr_u[cs_of_a[cam_k]], ego_T_cam=ego_T_sensor_u[cs_of_a[cam_k]],
-            global_T_ego=global_T_ego[cam_k], width=np.array(widths, dtype=np.int32)[cam_k],
-            height=np.array(heights, dtype=np.int32)[cam_k]),
+            global_T_ego=global_T_ego[cam_k], width=kf.widths[cam_k].astype(np.int32),
+            height=kf.heights[cam_k].astype(np.int32)),
     }
     bar.advance()
     return SampleArrays(arrays, tokens, list(sel.scene_names), key_pose.reshape(n, 4, 4))
