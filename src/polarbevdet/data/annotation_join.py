@@ -131,9 +131,9 @@ class AnnotationJoin:
     def apply(self, part: dict[str, Any]) -> dict[str, Any] | None:
         """A decoded chunk (`annotation_parse.decode_part`) joined: `sample_row` (int64, into table sample),
         `instance_row` (int64, into table instance), `label` (int8: `instance_label`) and `attribute` (int8: 0 none,
-        k + 1 = `attribute_names[k]`) in place of its sample, instance and attribute keys, and only the rows of a detection class or a bicycle rack (the others
-        leave only their `dropped_token_key`, for the uniqueness of tokens); None for a dangling reference or a
-        non-detection attribute."""
+        k + 1 = `attribute_names[k]`) in place of its sample, instance and attribute keys, and only the rows of a
+        detection class or a bicycle rack (the others leave only their `dropped_token_key`, for the uniqueness of
+        tokens); None for a dangling reference or a non-detection attribute."""
         rows = self.samples.find_runs(part.pop("sample_token_key"))
         inst = self.instances.find(part.pop("instance_token_key"))
         if (rows < 0).any() or (inst < 0).any():

@@ -1,6 +1,6 @@
 """Fast path of the key frames for `prepare-data`: tables `sample_data` and `ego_pose` as columns, no dicts.
 
-`samples._key_frames` is the reference (dict tables, a one-line error for every malformed record). Here the two
+`selection.reference_key_frames` is the reference (dict tables, a one-line error for every malformed record). Here the two
 largest tables after `sample_annotation` (a third of a million records each on the bench, ten times that on
 trainval) are read at the text level (`table_text`), in chunks of whole records: msgspec checks every record
 under the schema of `table_schema` (every field present, of its JSON type; no other field) and gives the numbers,
@@ -27,7 +27,7 @@ import msgspec
 import numpy as np
 
 from polarbevdet.data.annotation_join import KeyIndex, hex_tokens
-from polarbevdet.data.samples import NUM_SLOTS, KeyFrames, Selection
+from polarbevdet.data.selection import NUM_SLOTS, KeyFrames, Selection
 from polarbevdet.data.table_text import TableText, chunk, chunk_bounds, hex_keys
 from polarbevdet.data.tables import NuScenesTables, all_plain_relative
 
@@ -62,13 +62,15 @@ class _EgoPose(msgspec.Struct, gc=False, forbid_unknown_fields=True):
 
 
 class _Labels:
-    """Lazy 'table T: record TOKEN' labels for messages."""
+    """Lazy 'table T: record TOKEN' labels for messages, of 'S' tokens or of their (K, 2) `hex_keys`."""
 
     def __init__(self, table: str, tokens: np.ndarray) -> None:
         self.table, self.tokens = table, tokens
 
     def __getitem__(self, k: int) -> str:
-        return f"table {self.table}: record {self.tokens[k].decode()}"
+        t = self.tokens[k]
+        token = t.decode() if isinstance(t, bytes) else "".join(f"{int(half):016x}" for half in t)
+        return f"table {self.table}: record {token}"
 
 
 def _chunks(path: Path, read: Callable[[TableText], dict | None], fields: tuple[str, ...],
@@ -144,7 +146,7 @@ def _ego_pose_chunk(text: TableText) -> dict[str, np.ndarray] | None:
     tokens = text.tokens("token")
     if tokens is None:
         return None
-    return {"token_key": tokens[0], "token_digits": tokens[1], "rotation": poses[:, :4], "translation": poses[:, 4:]}
+    return {"token_key": tokens[0], "rotation": poses[:, :4], "translation": poses[:, 4:]}
 
 
 @dataclass
@@ -154,7 +156,6 @@ class KeyFrameTables:
 
     sample_data: dict[str, np.ndarray]  # token_key (all records); the key frames' key_digits, *_key, numbers, filename
     ego_pose: KeyIndex  # by token
-    ego_digits: np.ndarray  # E, 32  uint8
     ego_rotation: np.ndarray  # E, 4
     ego_translation: np.ndarray  # E, 3
 
@@ -171,10 +172,10 @@ class KeyFrameTables:
         ego_pose = KeyIndex(ego["token_key"])
         if not ego_pose.unique:
             return None
-        return cls(sample_data, ego_pose, ego["token_digits"], ego["rotation"], ego["translation"])
+        return cls(sample_data, ego_pose, ego["rotation"], ego["translation"])
 
     def key_frames(self, tables: NuScenesTables, sel: Selection, check_files: bool) -> KeyFrames | None:
-        """`samples._key_frames(tables, sel, check_files)` from the columns, or None (module docstring)."""
+        """`selection.reference_key_frames(tables, sel, check_files)` from the columns, or None (module docstring)."""
         n, sd = len(sel.sample_recs), self.sample_data
         sample_table = tables.table("sample")
         sample_tokens = hex_tokens([s["token"] for s in sample_table])
@@ -203,7 +204,8 @@ class KeyFrameTables:
         k = picked[flat]
         if (sd["width"][k] < 0).any() or (sd["height"][k] < 0).any():
             return None
-        pose = self.ego_pose.find(sd["ego_pose_token_key"][k])
+        pose_keys = sd["ego_pose_token_key"][k]
+        pose = self.ego_pose.find(pose_keys)
         if (pose < 0).any():
             return None  # a dangling ego_pose token
         rotation, translation = self.ego_rotation[pose], self.ego_translation[pose]
@@ -217,4 +219,4 @@ class KeyFrameTables:
             slots=flat, tokens=tokens, filenames=filenames, timestamps=sd["timestamp"][k], widths=sd["width"][k],
             heights=sd["height"][k], calibrated_sensor_rows=cs_row[k], ego_rotation=rotation,
             ego_translation=translation, what=_Labels("sample_data", tokens),
-            ego_what=_Labels("ego_pose", self.ego_digits[pose].view("S32").reshape(-1)))
+            ego_what=_Labels("ego_pose", pose_keys))

@@ -1,8 +1,8 @@
 """nuScenes tables -> one `SampleRecord` per key frame (self-contained; no nuscenes-devkit at run time).
 
 For each key-frame sample of the chosen scenes (sample-table order):
-- the key-frame `sample_data` of LIDAR_TOP and of the 6 cameras (the devkit's `sample['data']`: the
-  key-frame record of each channel; if a channel has several, the last in table order, as the devkit);
+- the key-frame `sample_data` of LIDAR_TOP and of the 6 cameras (`selection.KeyFrames`: the devkit's
+  `sample['data']`: the key-frame record of each channel; if a channel has several, the last in table order);
 - the calibration (`calibrated_sensor`: sensor -> ego, intrinsics) and the ego pose of *each* record at
   its own timestamp (`ego_pose`), as `nusc.get_sample_data` uses them;
 - the GT of the 10 detection classes from `polarbevdet.data.annotations` (the one implementation of the
@@ -23,10 +23,8 @@ from typing import TYPE_CHECKING
 
 import os
 from dataclasses import dataclass
-from itertools import chain, repeat
-from operator import itemgetter
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -34,44 +32,15 @@ from polarbevdet.data.annotations import load_annotations_flat
 
 if TYPE_CHECKING:  # the columnar fast path is optional
     from polarbevdet.data.annotation_columns import AnnotationColumns
-from polarbevdet.data.classes import CAMERA_CHANNELS, LIDAR_CHANNEL
 from polarbevdet.data.info_columns import (NUM_CAMERAS, CodedAnnotations, InfoColumns, RecordBuilder, bytes_array,
                                           decode, scatter_cameras, trimmed_bytes)
 from polarbevdet.data.records import SampleRecord
-from polarbevdet.data.tables import NuScenesTables, all_plain_relative, check_relative_name, gc_paused
+from polarbevdet.data.selection import (MAX_MISSING_LISTED, NUM_SLOTS, KeyFrames, RecordNames, Selection, float_rows,
+                                       reference_key_frames, select_samples)
+from polarbevdet.data.tables import NuScenesTables, gc_paused
 from polarbevdet.errors import UserError
 from polarbevdet.geometry.transforms import quat_to_matrix, quat_x_axis
 from polarbevdet.utils.progress import ProgressSteps
-
-SENSOR_SLOTS: tuple[str, ...] = (LIDAR_CHANNEL, *CAMERA_CHANNELS)  # slot 0 = lidar, 1..6 = cameras
-_SLOT = {ch: i for i, ch in enumerate(SENSOR_SLOTS)}
-NUM_SLOTS = len(SENSOR_SLOTS)
-MAX_MISSING_LISTED = 5
-
-
-def _float_rows(values: list[Any], width: int, what: list[str], field: str) -> np.ndarray:
-    """Stack lists of `width` numbers into (n, width) float64; a one-line error names the first bad one."""
-    if not values:
-        return np.zeros((0, width))
-    try:
-        if set(map(type, values)) == {list} and set(map(len, values)) == {width}:  # one C-level pass
-            arr = np.fromiter(chain.from_iterable(values), dtype=np.float64, count=width * len(values))
-            arr = arr.reshape(-1, width)
-        else:
-            arr = np.array(values, dtype=np.float64)
-        if arr.shape == (len(values), width) and np.isfinite(arr).all():
-            return arr
-    except (TypeError, ValueError, OverflowError):
-        pass
-    for v, w in zip(values, what):
-        try:
-            ok = np.asarray(v, dtype=np.float64).shape == (width,) and np.isfinite(np.asarray(v, np.float64)).all()
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise UserError(f"{w} field '{field}' = {v!r}: expected {width} finite numbers")
-    raise UserError(f"field '{field}': expected {width} finite numbers")  # pragma: no cover
-
 
 def _rotations(quats: np.ndarray, what: list[str], field: str) -> np.ndarray:
     """(n, 4) w, x, y, z -> (n, 3, 3); zero quaternions are bad input."""
@@ -89,161 +58,6 @@ def _transforms(rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
     out[:, :3, 3] = trans
     out[:, 3, 3] = 1.0
     return out
-
-
-@dataclass
-class Selection:
-    sample_recs: list[dict]  # S sample records in table order
-    scene_names: list[str]  # S
-    row_of: dict[str, int]  # sample token -> row among sample_recs
-    sample_index: dict[str, int]  # every sample token -> its position in table sample
-    cs_slot: dict[str, int | None]  # calibrated_sensor token -> slot (None: radar and other channels)
-
-
-def _select(tables: NuScenesTables, scenes: Sequence[str] | None) -> Selection:
-    for name in ("scene", "sample", "sensor", "calibrated_sensor"):
-        tables.index(name)  # every record a dict with a unique token (free when prepare-data indexed them)
-    scene_tab = tables.table("scene")
-    name_of: dict[str, str] = {s["token"]: tables.field("scene", s, "name") for s in scene_tab}
-    if scenes is None:
-        wanted = set(name_of)
-    else:
-        scenes = list(scenes)
-        known = set(name_of.values())
-        missing = [s for s in scenes if s not in known]
-        if missing:
-            raise UserError(f"scene(s) {', '.join(map(repr, missing[:MAX_MISSING_LISTED]))} not in table scene "
-                            f"of {tables.table_dir}")
-        keep = set(scenes)
-        wanted = {tok for tok, name in name_of.items() if name in keep}
-
-    sample_index = tables.index("sample")
-    sample_recs, scene_names = [], []
-    for rec in tables.table("sample"):
-        stok = tables.field("sample", rec, "scene_token")
-        if type(stok) is not str or stok not in name_of:
-            tables.follow("sample", rec, "scene_token", "scene")  # dangling -> one-line error
-        if stok in wanted:
-            for f in ("prev", "next"):
-                ref = tables.field("sample", rec, f)
-                if ref != "" and (type(ref) is not str or ref not in sample_index):
-                    tables.follow("sample", rec, f, "sample")
-            ts = tables.field("sample", rec, "timestamp")
-            if not isinstance(ts, int) or isinstance(ts, bool):
-                raise UserError(f"table sample: record {rec['token']} field 'timestamp' = {ts!r}: expected µs (int)")
-            sample_recs.append(rec)
-            scene_names.append(name_of[stok])
-
-    # calibrated_sensor token -> slot (None for radar and other channels).
-    sensor_channel = {s["token"]: tables.field("sensor", s, "channel") for s in tables.table("sensor")}
-    cs_slot: dict[str, int | None] = {}
-    for cs in tables.table("calibrated_sensor"):
-        st = tables.field("calibrated_sensor", cs, "sensor_token")
-        if type(st) is not str or st not in sensor_channel:
-            tables.follow("calibrated_sensor", cs, "sensor_token", "sensor")
-        channel = sensor_channel[st]
-        cs_slot[cs["token"]] = _SLOT.get(channel) if type(channel) is str else None
-
-    row_of = {rec["token"]: i for i, rec in enumerate(sample_recs)}
-    return Selection(sample_recs, scene_names, row_of, sample_index, cs_slot)
-
-
-def _picked(tables: NuScenesTables, sel: Selection) -> list[dict | None]:
-    """The S * 7 key-frame sample_data records of the selected samples (slot order of SENSOR_SLOTS)."""
-    for name in ("sample_data", "ego_pose"):
-        tables.index(name)  # every record a dict with a unique token
-    row_of, sample_index, cs_slot = sel.row_of, sel.sample_index, sel.cs_slot
-    picked: list[dict | None] = [None] * (len(sel.sample_recs) * NUM_SLOTS)
-    for sd in tables.table("sample_data"):
-        try:
-            if not sd["is_key_frame"]:
-                continue
-            st = sd["sample_token"]
-            cst = sd["calibrated_sensor_token"]
-        except (KeyError, TypeError):
-            for f in ("is_key_frame", "sample_token", "calibrated_sensor_token"):
-                tables.field("sample_data", sd, f)
-            raise
-        if type(st) is not str or type(cst) is not str:
-            tables.follow("sample_data", sd, "sample_token" if type(st) is not str else "calibrated_sensor_token",
-                          "sample" if type(st) is not str else "calibrated_sensor")
-        row = row_of.get(st)
-        if row is None:
-            if st not in sample_index:
-                tables.follow("sample_data", sd, "sample_token", "sample")
-            continue
-        slot = cs_slot.get(cst, -1)
-        if slot == -1:
-            tables.follow("sample_data", sd, "calibrated_sensor_token", "calibrated_sensor")
-        if slot is not None:
-            picked[row * NUM_SLOTS + slot] = sd  # last key frame of a channel wins, as in the devkit
-    return picked
-
-
-@dataclass
-class KeyFrames:
-    """The key-frame sample_data records of the selected samples (one per sample and sensor slot, row-major) with
-    their calibration and the ego pose at their own timestamp, as columns; `key_frames.KeyFrameTables.key_frames`
-    builds the same from the text of the tables."""
-
-    slots: np.ndarray  # K  int64  row * 7 + slot (SENSOR_SLOTS), increasing
-    tokens: np.ndarray  # K  'S' sample_data tokens
-    filenames: np.ndarray  # K  'S' (UTF-8) normalised by `tables.check_relative_name`
-    timestamps: np.ndarray  # K  int64 µs
-    widths: np.ndarray  # K  int64 pixels (0 when absent)
-    heights: np.ndarray  # K  int64
-    calibrated_sensor_rows: np.ndarray  # K  int64 rows of table calibrated_sensor
-    ego_rotation: np.ndarray  # K, 4  w, x, y, z (finite)
-    ego_translation: np.ndarray  # K, 3
-    what: Any  # what[k]: 'table sample_data: record TOKEN' (for messages)
-    ego_what: Any  # the same for the ego poses
-
-
-def _key_frames(tables: NuScenesTables, sel: Selection, check_files: bool) -> KeyFrames:
-    """`KeyFrames` from the dict tables, with a one-line error for every malformed record."""
-    picked = _picked(tables, sel)
-    flat: list[dict] = []
-    slots: list[int] = []
-    for row, rec in enumerate(sel.sample_recs):
-        base = row * NUM_SLOTS
-        if picked[base] is None:
-            raise UserError(f"table sample_data: sample {rec['token']} has no key-frame {LIDAR_CHANNEL} record")
-        for slot in range(NUM_SLOTS):
-            sd = picked[base + slot]
-            if sd is None:
-                if check_files:
-                    raise UserError(f"table sample_data: sample {rec['token']} has no key-frame "
-                                    f"{SENSOR_SLOTS[slot]} record (needed for images; --tables-only skips cameras)")
-                continue
-            flat.append(sd)
-            slots.append(base + slot)
-    cs_rows = _follow_all(tables, flat, "calibrated_sensor_token", "calibrated_sensor")
-    ep_table = tables.table("ego_pose")
-    ep_recs = [ep_table[i] for i in _follow_all(tables, flat, "ego_pose_token", "ego_pose")]
-    what, ep_what = _Names("sample_data", flat), _Names("ego_pose", ep_recs)
-    stamps = _values(tables, "sample_data", flat, "timestamp")
-    widths = [w or 0 for w in map(dict.get, flat, repeat("width"))]
-    heights = [h or 0 for h in map(dict.get, flat, repeat("height"))]
-    if not set(map(type, stamps)) <= {int}:
-        k = next(k for k, t in enumerate(stamps) if type(t) is not int)
-        raise UserError(f"{what[k]} field 'timestamp' = {stamps[k]!r}: expected µs (int)")
-    if not (set(map(type, widths)) | set(map(type, heights)) <= {int} and min(widths, default=0) >= 0
-            and min(heights, default=0) >= 0):
-        k = next(k for k, (w, h) in enumerate(zip(widths, heights))
-                 if not (type(w) is int and type(h) is int and w >= 0 and h >= 0))
-        raise UserError(f"{what[k]} fields 'width'/'height' = {(widths[k], heights[k])!r}: expected pixels (int)")
-    names = _values(tables, "sample_data", flat, "filename")
-    if not all_plain_relative(names):  # normalise the others (or name the bad one)
-        names = [check_relative_name(nm, lambda k=k: f"{what[k]} field 'filename'", dataroot=tables.dataroot)
-                 for k, nm in enumerate(names)]
-    return KeyFrames(
-        slots=np.asarray(slots, dtype=np.int64).reshape(-1), tokens=bytes_array([sd["token"] for sd in flat]),
-        filenames=bytes_array(names), timestamps=np.asarray(stamps, dtype=np.int64).reshape(-1),
-        widths=np.asarray(widths, dtype=np.int64).reshape(-1), heights=np.asarray(heights, dtype=np.int64).reshape(-1),
-        calibrated_sensor_rows=np.asarray(cs_rows, dtype=np.int64).reshape(-1),
-        ego_rotation=_float_rows(_values(tables, "ego_pose", ep_recs, "rotation"), 4, ep_what, "rotation"),
-        ego_translation=_float_rows(_values(tables, "ego_pose", ep_recs, "translation"), 3, ep_what, "translation"),
-        what=what, ego_what=ep_what)
 
 
 SUMMARY_COLUMNS = ("box_offsets", "box_label", "box_num_lidar_pts", "box_num_radar_pts")  # what a summary counts
@@ -321,39 +135,6 @@ def _boxes_in_ego(global_T_ego: np.ndarray, box_sample: np.ndarray, center: np.n
     return center_ego, np.arctan2(x_ego[:, 1], x_ego[:, 0]), velocity_ego
 
 
-class _Names:
-    """Lazy 'table T: record TOKEN' labels for error messages (built only when one is needed)."""
-
-    def __init__(self, table: str, records: list[dict]) -> None:
-        self.table, self.records = table, records
-
-    def __getitem__(self, i: int) -> str:
-        return f"table {self.table}: record {self.records[i].get('token', '?')}"
-
-    def __iter__(self):
-        return (self[i] for i in range(len(self.records)))
-
-
-def _values(tables: NuScenesTables, table: str, records: list[dict], field: str) -> list[Any]:
-    """`tables.field(table, r, field)` of many records (one C-level pass; the slow path names a missing one)."""
-    try:
-        return list(map(itemgetter(field), records))
-    except KeyError:
-        return [tables.field(table, r, field) for r in records]
-
-
-def _follow_all(tables: NuScenesTables, records: list[dict], field: str, target: str) -> list[int]:
-    """`tables.follow` for many records at once: the rows of table `target` they name (one dict lookup each; the
-    slow path names the bad one)."""
-    index = tables.index(target)
-    try:  # a C-level pass
-        return list(map(index.__getitem__, map(itemgetter(field), records)))
-    except (KeyError, TypeError):
-        for r in records:
-            tables.follow("sample_data", r, field, target)
-        raise
-
-
 def _missing_files_error(root: Path, missing: list[str], total: int) -> UserError:
     listed = ", ".join(missing[:MAX_MISSING_LISTED])
     more = f" and {len(missing) - MAX_MISSING_LISTED} more" if len(missing) > MAX_MISSING_LISTED else ""
@@ -429,22 +210,22 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
     frames from columns (`key_frames.KeyFrameTables.key_frames`; None from it: the dict tables decide)."""
     bar = bar or ProgressSteps(total=0)  # not entered: advancing it does nothing
     root = tables.dataroot
-    sel = _select(tables, scenes)
+    sel = select_samples(tables, scenes)
     bar.advance()
     n = len(sel.sample_recs)
     kf = fast(tables, sel, check_files) if fast is not None else None
     if kf is None:  # the general path: dict tables, every problem named
-        kf = _key_frames(tables, sel, check_files)
+        kf = reference_key_frames(tables, sel, check_files)
 
     # Calibration: one record per sensor and scene (or log), shared by many sample_data -> convert once.
     cs_rows, cs_of_a = np.unique(kf.calibrated_sensor_rows, return_inverse=True)  # cs_of_a: K  into the unique ones
     cs_table = tables.table("calibrated_sensor")
     cs_uniq = [cs_table[i] for i in cs_rows.tolist()]
-    cs_what = _Names("calibrated_sensor", cs_uniq)
+    cs_what = RecordNames("calibrated_sensor", cs_uniq)
     ego_T_sensor_u = _transforms(
-        _rotations(_float_rows([tables.field("calibrated_sensor", c, "rotation") for c in cs_uniq], 4, cs_what,
+        _rotations(float_rows([tables.field("calibrated_sensor", c, "rotation") for c in cs_uniq], 4, cs_what,
                                "rotation"), cs_what, "rotation"),
-        _float_rows([tables.field("calibrated_sensor", c, "translation") for c in cs_uniq], 3, cs_what, "translation"))
+        float_rows([tables.field("calibrated_sensor", c, "translation") for c in cs_uniq], 3, cs_what, "translation"))
     global_T_ego = _transforms(_rotations(kf.ego_rotation, kf.ego_what, "rotation"), kf.ego_translation)
     names = kf.filenames
     intr_u = np.zeros((len(cs_uniq), 3, 3))
