@@ -176,3 +176,16 @@ def test_a_zero_ego_rotation_is_named_alike_by_both_paths(tmp_path, realgt_miniv
             sample_arrays(NuScenesTables(root, "v1.0-mini"), None, check_files=False, fast=key_frames)
         messages.append(str(err.value))
     assert messages[0] == messages[1] and used in messages[0]
+
+
+def test_references_of_non_key_records_need_only_be_strings(tmp_path, realgt_minival):
+    """The reference reads a sweep's sample / sensor / ego pose tokens not at all: any string there keeps the fast
+    path, with the reference's result."""
+    def change(records):
+        for sweep in [r for r in records if not r["is_key_frame"]][:3]:
+            sweep["sample_token"], sweep["ego_pose_token"], sweep["calibrated_sensor_token"] = "x", "", "not hex"
+
+    root = _edited(tmp_path, realgt_minival, change)
+    fast, tables, got, ref = _both(root, "v1.0-mini", False)
+    assert fast.key_frames(tables, select_samples(tables, None), False) is not None
+    _assert_same(got, ref)

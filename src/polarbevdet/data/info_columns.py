@@ -96,8 +96,9 @@ def bytes_array(strings: Sequence[str], shape: tuple[int, ...] | None = None) ->
 
 
 def trimmed_bytes(arr: np.ndarray) -> np.ndarray:
-    """An 'S' array at the width `bytes_array` gives its strings (the longest one's, at least 1)."""
-    return arr.astype(f"S{max(1, int(np.char.str_len(arr).max(initial=0)))}")
+    """An 'S' array at the width `bytes_array` gives its strings (the longest one's, at least 1); the array itself
+    when it has that width already."""
+    return arr.astype(f"S{max(1, int(np.char.str_len(arr).max(initial=0)))}", copy=False)
 
 
 def codes(values: Sequence[str]) -> tuple[np.ndarray, list[str]]:

@@ -107,14 +107,15 @@ def _sample_data_chunk(text: TableText) -> dict[str, np.ndarray] | None:
         return None
     if any(text.strings(f) is None for f in ("fileformat", "prev", "next")):
         return None  # strings, as the schema says (their values are not used)
-    tokens = {f: text.tokens(f) for f in ("token", "sample_token", "ego_pose_token", "calibrated_sensor_token")}
+    key = numbers[:, 1] != 0
+    tokens = {"token": text.tokens("token")}  # every record's (tokens are unique); the references of key frames only
+    tokens.update({f: text.tokens(f, rows=key) for f in ("sample_token", "ego_pose_token", "calibrated_sensor_token")})
     names = text.strings("filename")
     if names is None or any(t is None for t in tokens.values()):
         return None
-    key = numbers[:, 1] != 0
     first, size = names[0][key], names[1][key]
     return {"token_key": tokens["token"][0], "key_digits": tokens["token"][1][key],
-            **{f"{f}_key": tokens[f][0][key] for f in ("sample_token", "ego_pose_token", "calibrated_sensor_token")},
+            **{f"{f}_key": tokens[f][0] for f in ("sample_token", "ego_pose_token", "calibrated_sensor_token")},
             "timestamp": numbers[key, 0], "height": numbers[key, 2], "width": numbers[key, 3],
             "filename": _string_array(text, first, size)}
 

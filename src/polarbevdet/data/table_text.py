@@ -139,13 +139,15 @@ class TableText:
             return None  # the value is not the string after the key
         return value + 1, self.end[key + 1] - value - 1
 
-    def tokens(self, field: str, *, may_be_empty: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    def tokens(self, field: str, *, may_be_empty: bool = False,
+               rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The `hex_keys` (K, 2) and the digits (K, 32) uint8 of the K records whose `field` is a token, and which
-        records those are ((n,) bool); None unless every value is a token (or "", with `may_be_empty`)."""
+        records those are ((n,) bool); None unless every value is a token (or "", with `may_be_empty`). `rows`
+        (an (n,) bool mask): only those records are read (the others need only hold a string); `has` is then theirs."""
         spans = self.strings(field)
         if spans is None:
             return None
-        first, size = spans
+        first, size = spans if rows is None else (spans[0][rows], spans[1][rows])
         has = size == 32
         if not (has | (size == 0)).all() or not (may_be_empty or has.all()):
             return None
