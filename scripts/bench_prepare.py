@@ -2,6 +2,7 @@
 
     .venv/bin/python scripts/bench_prepare.py [--root DIR] [--scenes 850] [--samples-per-scene 40]
                                               [--generator auto|synthetic|builtin] [--devkit-python PY]
+                                              [--repeats 3] [--sweeps 0]
 
 1. Makes (or reuses) a tables-only dataroot of trainval size: 850 scenes x 40 key frames, ~40 annotations
    per sample with prev/next chains, 7 key-frame sample_data (LIDAR_TOP + 6 cameras) per sample, one
@@ -9,6 +10,9 @@
    `--generator synthetic` (default `auto`: when `polarbevdet.synthetic` exists) the project's
    generator writes it; otherwise the small writer below (`builtin`) does, naming the scenes after the
    official train/val lists so that the version `v1.0-trainval` resolves the official splits.
+   `--sweeps N` adds N non-key sample_data records (each with its own ego pose) after every key-frame record, in
+   a sibling dataroot `<root>-sweeps<N>` (the other tables hard-linked): trainval's 2.6 M sample_data are about
+   `--sweeps 10`.
 2. Times, each in a fresh process (peak memory = that process's ru_maxrss):
    - ours: `prepare_data(..., splits="train,val", tables_only=True)` = parse the 13 tables + the info columns
      of every scene (`samples.sample_arrays`, `samples.gt_arrays`) + `save_infos` per split (the whole of `polarbev prepare-data`);
@@ -135,6 +139,39 @@ def write_builtin(root: Path, version: str, n_scenes: int, n_samples: int, seed:
         _dump(vd / f"{name}.json", recs)
 
 
+def add_sweeps(base: Path, version: str, per_key: int, seed: int = 0) -> Path:
+    """`<base>-sweeps<per_key>`: the dataroot `base` with `per_key` sweeps after every key-frame sample_data record
+    (own token, ego pose and timestamp, file under sweeps/; as trainval's non-key records), reused when complete."""
+    import shutil
+
+    root = base.parent / f"{base.name}-sweeps{per_key}"
+    marker = root.parent / f".{root.name}.complete"
+    if marker.exists():
+        return root
+    shutil.rmtree(root, ignore_errors=True)
+    shutil.copytree(base, root, copy_function=os.link)  # hard links: the unchanged tables cost no disk
+    rnd = random.Random(seed)
+    vd = root / version
+    sample_data = json.loads((vd / "sample_data.json").read_bytes())
+    poses = {p["token"]: p for p in json.loads((vd / "ego_pose.json").read_bytes())}
+    out_sd, out_ep = [], list(poses.values())
+    for sd in sample_data:
+        out_sd.append(sd)
+        if not sd["is_key_frame"]:
+            continue
+        channel = sd["filename"].split("/")[1]
+        for k in range(1, per_key + 1):
+            token, ts = "%032x" % rnd.getrandbits(128), sd["timestamp"] + k * 50000
+            out_ep.append(dict(poses[sd["ego_pose_token"]], token=token, timestamp=ts))
+            out_sd.append(dict(sd, token=token, ego_pose_token=token, timestamp=ts, is_key_frame=False, prev="",
+                               next="", filename=f"sweeps/{channel}/{channel}__{ts}.{sd['fileformat']}"))
+    for name, recs in (("sample_data", out_sd), ("ego_pose", out_ep)):
+        (vd / f"{name}.json").unlink()  # a hard link: replace it, never write through it
+        _dump(vd / f"{name}.json", recs)
+    marker.write_text(f"{len(out_sd)} sample_data\n")
+    return root
+
+
 def make_dataroot(root: Path, generator: str, n_scenes: int, n_samples: int) -> tuple[str, str]:
     """(version, which generator) of a ready dataroot under `root` (reused when complete)."""
     if generator == "auto":
@@ -237,12 +274,17 @@ def main() -> None:
     ap.add_argument("--samples-per-scene", type=int, default=40)
     ap.add_argument("--generator", choices=["auto", "synthetic", "builtin"], default="auto")
     ap.add_argument("--devkit-python", default=os.environ.get("POLARBEV_DEVKIT_PYTHON", "/tmp/devkit-venv/bin/python"))
+    ap.add_argument("--sweeps", type=int, default=0,
+                    help="non-key sample_data per key-frame record, in a sibling dataroot (trainval: about 10)")
     ap.add_argument("--repeats", type=int, default=3,
                     help="runs of ours and of the devkit, alternating; the table shows the median run of each (on the "
                          "2-core VM the memory state of the machine moves single runs by about 20 %%)")
     args = ap.parse_args()
     if args.repeats < 1:
         print(f"bench_prepare: error: --repeats {args.repeats}: expected a count >= 1", file=sys.stderr)
+        raise SystemExit(2)
+    if args.sweeps < 0:
+        print(f"bench_prepare: error: --sweeps {args.sweeps}: expected a count >= 0", file=sys.stderr)
         raise SystemExit(2)
 
     from rich.console import Console
@@ -262,6 +304,8 @@ def main() -> None:
     if gen == "builtin":
         args.root.mkdir(parents=True, exist_ok=True)
     version, gen = make_dataroot(args.root, gen, args.scenes, args.samples_per_scene)
+    if args.sweeps:
+        args.root = add_sweeps(args.root, version, args.sweeps)
     size = sum(p.stat().st_size for p in (args.root / version).glob("*.json")) / 2**20
     console.print(f"dataroot {args.root} ({version}, generator {gen}): {size:,.0f} MiB of tables")
 
@@ -278,7 +322,8 @@ def main() -> None:
     biggest = max(ours["samples"], key=ours["samples"].get)
     load = run_json(sys.executable, LOAD, str(out / f"infos_{biggest}.npz"))
 
-    table = Table(title=f"prepare-data benchmark ({args.scenes} scenes x {args.samples_per_scene} samples, "
+    sweeps = f", {args.sweeps} sweeps per key-frame record" if args.sweeps else ""
+    table = Table(title=f"prepare-data benchmark ({args.scenes} scenes x {args.samples_per_scene} samples{sweeps}, "
                         f"{ours['boxes']:,} GT boxes with points; wall and CPU seconds, imports excluded)")
     for col in ("step", "wall s", "CPU s", "peak RSS MiB", "note"):
         table.add_column(col, justify="left" if col in ("step", "note") else "right")
