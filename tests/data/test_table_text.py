@@ -106,3 +106,54 @@ def test_empty_values_only_where_allowed_and_empty_tables():
 def test_a_schema_whose_text_fields_share_length_and_first_letter_is_a_programming_error():
     with pytest.raises(AssertionError):
         TableText.scan(b"[]", ("name", "nail"), ("name",))
+
+
+@pytest.mark.parametrize("layout", ["indent", "compact", "braces in strings"])
+def test_chunk_bounds_cut_between_whole_records(layout):
+    """Cuts found from a newline (never inside a JSON string) or, without newlines, from the parity of all quotes
+    before them: every chunk is a run of whole records, together all of them, in order; '}' and ',' inside strings
+    do not make cuts."""
+    from polarbevdet.data.table_text import chunk, chunk_bounds
+
+    records = _records(400, seed=3)
+    if layout == "braces in strings":
+        for r in records:
+            r["name"] = "},\n{".replace("\n", " ") + r["name"] + "}, {"
+    text = json.dumps(records, ensure_ascii=False, indent=None if layout == "compact" else 0)
+    data = bytearray(text.encode())
+    bounds = chunk_bounds(data, 9)
+    assert bounds is not None and len(bounds) > 5 and bounds == sorted(set(bounds))
+    stamps = []
+    for j in range(len(bounds) - 1):
+        part = TableText.scan(chunk(data, bounds, j), FIELDS, TEXT)
+        assert part is not None and part.decode(_Rec, lambda recs, rows: stamps.extend(r.timestamp for r in recs))
+    assert stamps == [r["timestamp"] for r in records]
+
+
+def test_chunk_bounds_refuse_escapes_where_parity_decides():
+    """An escaped quote breaks quote parity: without newlines the text is not cut at all; with them a cut whose
+    quotes hold it is refused (None: the general path decides), else the chunk that holds the escape is refused by
+    its scan and every other chunk reads whole."""
+    from polarbevdet.data.table_text import chunk, chunk_bounds
+
+    records = _records(50)
+    records[10]["name"] = 'a \\" b'  # an escaped quote: parity alone would be wrong
+    assert chunk_bounds(bytearray(json.dumps(records, ensure_ascii=False).encode()), 4) is None
+    cut = 0
+    for chunks in range(2, 13):
+        indented = bytearray(json.dumps(records, indent=0, ensure_ascii=False).encode())
+        bounds = chunk_bounds(indented, chunks)
+        if bounds is None:
+            continue
+        cut += 1
+        stamps, refused = [], 0
+        for j in range(len(bounds) - 1):
+            piece = chunk(indented, bounds, j)
+            scanned = TableText.scan(piece, FIELDS, TEXT)
+            assert (scanned is None) == (b"\\" in bytes(piece))
+            if scanned is None:
+                refused += 1
+            else:
+                assert scanned.decode(_Rec, lambda recs, rows: stamps.extend(r.timestamp for r in recs))
+        assert refused == 1 and set(stamps) < {r["timestamp"] for r in records}
+    assert cut  # some cuts were made beside the escape

@@ -222,11 +222,48 @@ def _decoder(record: type) -> msgspec.json.Decoder:
 def chunk_bounds(data: Any, chunks: int) -> list[int] | None:
     """Positions that cut the JSON array `data` into about `chunks` runs of whole records: the opening '[', the
     ',' between two records near each k/chunks of the text (outside any string), the closing ']'. None when the
-    text is not a plain array or holds a backslash (then quote parity would not tell strings apart)."""
+    text is not a plain array, or when a backslash stands where quote parity must tell strings apart.
+
+    A raw newline is never inside a JSON string, so a cut is sought from the first newline after each k/chunks
+    (the parity of the quotes counted from there); a text without newlines there takes the parity of the quotes
+    counted from its start. A backslash elsewhere is left to each chunk's `TableText.scan`, which refuses it."""
     a = np.frombuffer(data, dtype=np.uint8)
     first, last = text_ends(a)
     if first < 0 or a[first] != LBRACKET or a[last] != RBRACKET or last <= first:
         return None
+    bounds = [first]
+    for k in range(1, max(int(chunks), 1)):
+        start = max(first + 1, int(len(data) * k / chunks), bounds[-1] + 1)
+        newline = data.find(b"\n", start, last)
+        cut = _comma_after(data, a, newline, last) if newline >= 0 else None
+        if cut is None:
+            return _bounds_by_parity(data, a, chunks, first, last)
+        if cut > bounds[-1]:
+            bounds.append(cut)
+    return [*bounds, last]
+
+
+def _comma_after(data: Any, a: np.ndarray, outside: int, last: int) -> int | None:
+    """The first ',' between two records after position `outside` (which is outside any string), or None."""
+    pos = outside
+    for _ in range(64):
+        brace = data.find(b"}", pos, last)
+        if brace < 0:
+            return None
+        j = brace + 1
+        while data[j] in b" \t\r\n":
+            j += 1
+        if data[j] == COMMA:
+            if data.find(b"\\", outside, brace) >= 0:
+                return None  # an escape: quotes alone no longer tell strings apart
+            if np.count_nonzero(a[outside:brace] == QUOTE) % 2 == 0:  # outside strings
+                return j
+        pos = brace + 1
+    return None
+
+
+def _bounds_by_parity(data: Any, a: np.ndarray, chunks: int, first: int, last: int) -> list[int] | None:
+    """`chunk_bounds` by the parity of all quotes before each cut (texts without newlines)."""
     if data.find(b"\\") >= 0:
         return None
     bounds, quotes, counted = [first], 0, 0
