@@ -213,7 +213,7 @@ def timed(owner, name, label):
         phases[label] = [old[0] + time.perf_counter() - w, old[1] + time.process_time() - c]
         return out
     setattr(owner, name, wrapper)
-timed(P.KeyFrameTables, "read", "parent: sample_data + ego_pose as columns (text level)")
+timed(P.KeyFrameTables, "read", "parent: sample_data as columns (text level; ego_pose from the child)")
 timed(P, "load_tables_with_progress", "parent: the other 10 tables as dicts (msgspec under the schema)")
 timed(AC.AnnotationColumnsLoader, "result", "parent: its chunks of sample_annotation + joins (waits for the child)")
 timed(P, "sample_arrays", "parent: per-sample columns (cameras, poses)")
@@ -331,7 +331,7 @@ def main() -> None:
                   f"{ours['cpu_s']:.1f}", f"{ours['rss_mib']:,.0f}",
                   ", ".join(f"{k} {v:,}" for k, v in ours["samples"].items()) + "; runs " + _walls(ours_runs))
     if ours.get("child_cpu_s"):
-        table.add_row("  of which: forked child (chunks of sample_annotation)", "", f"{ours['child_cpu_s']:.1f}",
+        table.add_row("  of which: forked child (ego_pose, then chunks of sample_annotation)", "", f"{ours['child_cpu_s']:.1f}",
                       f"{ours['child_rss_mib']:,.0f}", "in parallel with the parent; CPU included above")
     table.add_row("  parse + index the 13 tables (in-process, for reference)", f"{parse['seconds']:.1f}", f"{parse['cpu_s']:.1f}", "",
                   "separate run (orjson)" if _has_orjson() else "separate run (json; pip install orjson)")

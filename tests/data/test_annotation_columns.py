@@ -134,3 +134,39 @@ def test_links_outside_the_time_order_of_an_instance_are_found_by_token(tmp_path
     np.testing.assert_array_equal(fast.velocity, ref.velocity)
     changed = [ref.tokens.index(t) for t in (a["token"], c["token"], d["token"], f["token"])]
     assert np.isfinite(ref.velocity[changed]).all()
+
+
+@pytest.mark.parametrize("mode", ["columns", "none", "not asked", "cancel"])
+def test_the_childs_first_task(realgt_minival, mode):
+    """The forked child runs the caller's first task (prepare-data: table ego_pose) before its chunks: `first()`
+    gives its columns (or None), the annotation columns still equal the in-process ones whether or not it was
+    asked for, and cancelling after it closes the pipe once (in a subprocess: fork is off once torch is in)."""
+    code = f"""
+import sys
+import numpy as np
+import polarbevdet.data.annotation_columns as ac
+from polarbevdet.data.key_frames import ego_pose_columns
+ac.CHUNK_BYTES = 200_000
+root, mode = sys.argv[1], {mode!r}
+table_dir = root + "/v1.0-mini"
+want, ref = ego_pose_columns(table_dir), ac.annotation_columns(root, "v1.0-mini")
+loader = ac.AnnotationColumnsLoader(root, "v1.0-mini",
+                                    first=lambda: None if mode == "none" else ego_pose_columns(table_dir))
+assert loader._pid is not None, "not forked"
+if mode != "not asked":
+    got = loader.first()
+    if mode == "none":
+        assert got is None
+    else:
+        assert got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in want)
+        assert loader.first() is got  # computed once
+if mode == "cancel":
+    loader.cancel()
+else:
+    cols = loader.result()
+    np.testing.assert_array_equal(cols.velocity, ref.velocity)
+    np.testing.assert_array_equal(cols.sample_row, ref.sample_row)
+assert "torch" not in sys.modules
+"""
+    env = {**os.environ, "POLARBEV_PREPARE_FORK": "1"}
+    subprocess.run([sys.executable, "-c", code, str(realgt_minival)], check=True, env=env, cwd=REPO)

@@ -21,7 +21,7 @@ import os
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -316,8 +316,8 @@ def _take(queue_fd: int) -> int | None:
     return b[0] if b else None
 
 
-def _child(w: int, tables: NuScenesTables, data: Any, bounds: list[int], queue_fd: int,
-           shared: SharedBuffer) -> None:  # pragma: no cover
+def _child(w: int, tables: NuScenesTables, data: Any, bounds: list[int], queue_fd: int, shared: SharedBuffer,
+           first: Callable[[], dict[str, Any] | None] | None) -> None:  # pragma: no cover
     try:
         with os.fdopen(w, "wb") as f:
             try:
@@ -327,6 +327,11 @@ def _child(w: int, tables: NuScenesTables, data: Any, bounds: list[int], queue_f
                 send_message(f, header={"join": join is not None}, columns=join.to_columns() if join else None,
                              shared=shared)
                 f.flush()  # the parent may be waiting for it
+                if first is not None:  # then the caller's first task (`AnnotationColumnsLoader.first`)
+                    with gc_paused():
+                        columns = first()
+                    send_message(f, header={"first": columns is not None}, columns=columns, shared=shared)
+                    f.flush()
                 while join is not None and (j := _take(queue_fd)) is not None:
                     with gc_paused():
                         part = _decode_joined(join, chunk(data, bounds, j))
@@ -347,11 +352,19 @@ class AnnotationColumnsLoader:
     chunk numbers). A child starts decoding chunks at once; the parent reads the other tables and builds the
     sample columns, then `result()` takes the remaining chunks itself, so the work evens out whatever the load
     of the machine. The child's columns come back through anonymous shared memory (`utils.forked.SharedBuffer`:
-    no copy through the pipe). Otherwise everything runs in-process at `result()`, same result."""
+    no copy through the pipe). Otherwise everything runs in-process at `result()`, same result.
 
-    def __init__(self, dataroot: str | os.PathLike, version: str) -> None:
+    `first`: a task of the caller (named columns, or None) that the child runs before its chunks, while the
+    parent does its own first work; `first()` delivers its result (run in-process when there is no child)."""
+
+    def __init__(self, dataroot: str | os.PathLike, version: str, *,
+                 first: Callable[[], dict[str, Any] | None] | None = None) -> None:
         self._tables = NuScenesTables(dataroot, version)
         self._pid: int | None = None
+        self._forked = False  # a child was started (it runs the `first` task)
+        self._task, self._task_done, self._task_result = first, False, None
+        self._file: Any = None  # the child's pipe, opened at its first read
+        self._join: tuple[dict, dict] | None = None  # the child's first message, once read
         self._data: Any = _read(self._tables)
         self._bounds = _bounds(self._data) if self._data is not None else None
         if self._bounds is None or len(self._bounds) < 3 or not _fork_enabled():
@@ -363,7 +376,32 @@ class AnnotationColumnsLoader:
         self._queue = qr
         self._shared = SharedBuffer(len(self._data))  # the columns of a chunk take less than its text
         tables, data, bounds, shared = self._tables, self._data, self._bounds, self._shared
-        self._pid, self._r = spawn(lambda w: _child(w, tables, data, bounds, qr, shared))
+        self._pid, self._r = spawn(lambda w: _child(w, tables, data, bounds, qr, shared, first))
+        self._forked = True
+
+    def first(self) -> dict[str, Any] | None:
+        """The result of the `first` task (None without one), computed once: by the child, or here."""
+        if self._task is None or self._task_done:
+            return self._task_result
+        self._task_done = True
+        if not self._forked:
+            with gc_paused():
+                self._task_result = self._task()
+        else:
+            self._join_message()
+            header, columns = self._receive(self._pipe())
+            self._task_result = columns if header.get("first") else None
+        return self._task_result
+
+    def _pipe(self):
+        if self._file is None:
+            self._file = os.fdopen(self._r, "rb")
+        return self._file
+
+    def _join_message(self) -> tuple[dict, dict]:
+        if self._join is None:
+            self._join = self._receive(self._pipe())
+        return self._join
 
     def result(self, tables: NuScenesTables | None = None) -> AnnotationColumns | None:
         """The columns (None: general path). `tables`: the parent's tables, already parsed (reused)."""
@@ -382,22 +420,24 @@ class AnnotationColumnsLoader:
         got: dict[int, dict[str, Any] | None] = {}
         ok, finished, join = True, False, None
         try:
-            with os.fdopen(self._r, "rb") as f:
+            f = self._pipe()
+            header, columns = self._join_message()
+            self.first()  # its message comes next, if the caller has not taken it
+            if header.get("join"):  # the child's join (its first message), for our own chunks
+                join = AnnotationJoin.from_columns(columns)
+                while ok and (j := _take(self._queue)) is not None:
+                    got[j] = _decode_joined(join, chunk(data, self._bounds, j))
+                    ok = got[j] is not None
+            else:
+                ok = False
+            while ok:
                 header, columns = self._receive(f)
-                if header.get("join"):  # the child's join (its first message), for our own chunks
-                    join = AnnotationJoin.from_columns(columns)
-                    while ok and (j := _take(self._queue)) is not None:
-                        got[j] = _decode_joined(join, chunk(data, self._bounds, j))
-                        ok = got[j] is not None
-                else:
-                    ok = False
-                while ok:
-                    header, columns = self._receive(f)
-                    if header.get("done"):
-                        break
-                    got[header["chunk"]], ok = columns, header["ok"]
+                if header.get("done"):
+                    break
+                got[header["chunk"]], ok = columns, header["ok"]
             finished = ok  # else the child is not needed any more (and may be blocked on a full pipe)
         finally:
+            self._file.close()
             os.close(self._queue)
             if finished:
                 os.waitpid(pid, 0)
@@ -420,5 +460,9 @@ class AnnotationColumnsLoader:
         self._data = None
         if self._pid is not None:
             os.close(self._queue)
-            kill_child(self._pid, self._r)
+            if self._file is not None:  # it owns the pipe's descriptor
+                self._file.close()
+                kill_child(self._pid, None)
+            else:
+                kill_child(self._pid, self._r)
             self._pid = None

@@ -150,6 +150,12 @@ def _ego_pose_chunk(text: TableText) -> dict[str, np.ndarray] | None:
     return {"token_key": tokens[0], "rotation": poses[:, :4], "translation": poses[:, 4:]}
 
 
+def ego_pose_columns(table_dir: str | Path) -> dict[str, np.ndarray] | None:
+    """Table ego_pose of `table_dir` as columns: `token_key` (E, 2) `hex_keys`, `rotation` (E, 4) w, x, y, z,
+    `translation` (E, 3); None when it is not as the module docstring says."""
+    return _chunks(Path(table_dir) / "ego_pose.json", _ego_pose_chunk, EGO_POSE_FIELDS, ("token",))
+
+
 @dataclass
 class KeyFrameTables:
     """Tables sample_data (its key-frame records) and ego_pose as columns (`read`), and the key frames of a
@@ -161,13 +167,16 @@ class KeyFrameTables:
     ego_translation: np.ndarray  # E, 3
 
     @classmethod
-    def read(cls, table_dir: str | Path) -> "KeyFrameTables | None":
-        """Both tables of `table_dir`, or None when either is not as the module docstring says."""
+    def read(cls, table_dir: str | Path, *,
+             ego_pose: Callable[[], dict[str, np.ndarray] | None] | None = None) -> "KeyFrameTables | None":
+        """Both tables of `table_dir`, or None when either is not as the module docstring says. `ego_pose`: gives
+        `ego_pose_columns(table_dir)` computed elsewhere (`prepare-data`'s forked child reads that table while
+        this process reads sample_data)."""
         sample_data = _chunks(Path(table_dir) / "sample_data.json", _sample_data_chunk, SAMPLE_DATA_FIELDS,
                               _SAMPLE_DATA_TEXT)
         if sample_data is None or not KeyIndex(sample_data.pop("token_key")).unique:
             return None  # a repeated sample_data token
-        ego = _chunks(Path(table_dir) / "ego_pose.json", _ego_pose_chunk, EGO_POSE_FIELDS, ("token",))
+        ego = ego_pose() if ego_pose is not None else ego_pose_columns(table_dir)
         if ego is None:
             return None
         ego_pose = KeyIndex(ego["token_key"])

@@ -16,6 +16,7 @@ refused. Empty splits are written (and reported by the CLI); when every split is
 from __future__ import annotations
 
 import os
+from functools import partial
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -25,7 +26,7 @@ from polarbevdet.data.annotation_columns import AnnotationColumnsLoader
 from polarbevdet.data.classes import DETECTION_CLASSES, TABLE_NAMES
 from polarbevdet.data.info_columns import InfoColumns
 from polarbevdet.data.infos import InfoWriter, info_path
-from polarbevdet.data.key_frames import KeyFrameTables
+from polarbevdet.data.key_frames import KeyFrameTables, ego_pose_columns
 from polarbevdet.data.records import SampleRecord
 from polarbevdet.data.samples import gt_arrays, sample_arrays
 from polarbevdet.data.splits import resolve_split_scenes
@@ -79,10 +80,12 @@ def prepare_data(
     folder = OutputFolder(out, command="prepare-data", inputs=[p for p in (dataroot, split_file) if p is not None])
     tables = NuScenesTables(dataroot, version)
     # The GT columns of the largest table come from a forked child (or in-process) while the parent reads
-    # the other tables; None -> the general path reads sample_annotation itself (and names any problem).
-    loader = AnnotationColumnsLoader(dataroot, version)
+    # the other tables; None -> the general path reads sample_annotation itself (and names any problem). The
+    # child reads table ego_pose first, while the parent reads sample_data.
+    loader = AnnotationColumnsLoader(dataroot, version, first=partial(ego_pose_columns, tables.table_dir))
     try:
-        fast = KeyFrameTables.read(tables.table_dir)  # None: the dict tables (and their one-line errors) decide
+        # None: the dict tables (and their one-line errors) decide
+        fast = KeyFrameTables.read(tables.table_dir, ego_pose=loader.first)
         load_tables_with_progress(tables, skip=("sample_annotation",) + (("sample_data", "ego_pose") if fast else ()))
         split_scenes = resolve_split_scenes(splits, split_file=split_file, version=version, tables=tables)
     except BaseException:
