@@ -149,12 +149,13 @@ def test_names_are_gathered_whole_up_to_the_end_of_the_text():
     from polarbevdet.data.key_frames import _string_array
     from polarbevdet.data.table_text import TableText
 
-    names = ["samples/" + "x" * 90 + ".jpg", "é/ü.jpg", "a", "b/c.pcd.bin"]
-    text = TableText.scan(json.dumps([{"f": n} for n in names], ensure_ascii=False).encode(), ("f",), ("f",))
-    first, size = text.strings("f")
-    got = _string_array(text, first, size)
-    assert got.tolist() == [n.encode() for n in names]
-    assert got.dtype == np.dtype(f"S{max(len(n.encode()) for n in names)}")
+    # the last: its window ends exactly at the end of the text ('ab"}]' is 5 bytes, the width of "abcde")
+    for names in (["samples/" + "x" * 90 + ".jpg", "é/ü.jpg", "a", "b/c.pcd.bin"], ["abcde", "ab"]):
+        text = TableText.scan(json.dumps([{"f": n} for n in names], ensure_ascii=False).encode(), ("f",), ("f",))
+        first, size = text.strings("f")
+        got = _string_array(text, first, size)
+        assert got.tolist() == [n.encode() for n in names]
+        assert got.dtype == np.dtype(f"S{max(len(n.encode()) for n in names)}")
 
 
 def test_a_zero_ego_rotation_is_named_alike_by_both_paths(tmp_path, realgt_minival):

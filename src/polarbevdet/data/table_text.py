@@ -158,8 +158,8 @@ class TableText:
         return packed_keys(nib), digits, has
 
     def window(self, width: int) -> np.ndarray:
-        """A view: window(w)[p] = the text's bytes p .. p + w - 1 (positions up to its length - w)."""
-        return as_strided(self.a, shape=(max(self.a.size - width, 0), width), strides=(1, 1))
+        """A view: window(w)[p] = the text's bytes p .. p + w - 1 (every p up to its length - w)."""
+        return as_strided(self.a, shape=(max(self.a.size - width + 1, 0), width), strides=(1, 1))
 
     def decode(self, record: type, take: Callable[[list, slice], None]) -> bool:
         """msgspec decodes the records under `record` (a strict struct of `fields`) RECORDS_PER_DECODE at a time,
