@@ -6,6 +6,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from polarbevdet.data.classes import TABLE_NAMES
@@ -159,3 +160,7 @@ def test_all_plain_relative_finds_a_bad_name_at_every_place_of_its_blocks():
     assert T.all_plain_relative(names + ["samples/é/ü.jpg"])
     assert not T.all_plain_relative(names + ["samples/é//ü.jpg"])
     assert T.all_plain_relative(["a\ud800b"]) == T.is_plain_relative("a\ud800b")
+    for name in ("é:x/a.jpg", "a:b", "é/ü.jpg", "samples/é//ü.jpg"):  # as 'S' UTF-8 arrays too (the fast path's)
+        as_bytes = np.array([good.encode(), name.encode()])
+        assert T.all_plain_relative(as_bytes) == T.all_plain_relative([good, name]) == T.is_plain_relative(name)
+    assert not T.all_plain_relative(np.array([b"\xff"]))  # not UTF-8

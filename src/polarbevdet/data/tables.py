@@ -71,16 +71,16 @@ def is_plain_relative(relative: Any) -> bool:
 
 
 def all_plain_relative(names: list[Any] | np.ndarray) -> bool:
-    """`all(map(is_plain_relative, names))`, with a few substring searches over the joined names when every name
+    """`all(map(is_plain_relative, names))`, with a few vectorised searches over the joined names when every name
     is a string (a name with a newline takes the one-by-one test). `names` may also be an 'S' array of UTF-8
     names (as the info files store them)."""
     if isinstance(names, np.ndarray):
         if names.dtype.kind != "S":
             return False
-        data = b"\n" + b"\n".join(names.reshape(-1).tolist()) + b"\n"
-        if data.count(b"\n") != names.size + 1 or not data.isascii() and not _utf8(data):
-            return all(is_plain_relative(_utf8(b) or "") for b in names.reshape(-1).tolist())
-        return _plain_text(data, lambda: (b[1:2] for b in names.reshape(-1).tolist()), b":")
+        try:
+            names = [b.decode("utf-8") for b in names.reshape(-1).tolist()]
+        except UnicodeDecodeError:
+            return False
     if not names:
         return True
     if set(map(type, names)) != {str}:
@@ -92,23 +92,10 @@ def all_plain_relative(names: list[Any] | np.ndarray) -> bool:
         data = text.encode("utf-8")  # bytes below 0x80 are the ASCII characters themselves
     except UnicodeEncodeError:  # a lone surrogate
         return all(map(is_plain_relative, names))
-    return _plain_text(data, lambda: (n[1:2] for n in names), ":")
-
-
-def _utf8(data: bytes) -> str | None:
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError:
-        return None
-
-
-def _plain_text(data: bytes, second_chars: Callable[[], Iterable[Any]], colon: Any) -> bool:
-    """`is_plain_relative` of every name of `data` (UTF-8 names, each between two '\n'); `second_chars()`: each
-    name's second character (a drive letter's ':')."""
     # empty, '.' or '/' first, '/' last, '/.' or '//' inside: a '\n' or '/' followed by a '\n', '/' or '.'
-    if b"\\" in data or b"\x00" in data or _separator_pair(data):
+    if "\\" in text or "\x00" in text or _separator_pair(data):
         return False
-    return b":" not in data or all(c != colon for c in second_chars())  # no drive letter
+    return ":" not in text or all(n[1:2] != ":" for n in names)  # no drive letter
 
 
 PAIR_BLOCK = 1 << 20  # bytes per step of `_separator_pair` (its temporaries stay in the cache)
