@@ -25,14 +25,15 @@ from typing import Any, Callable
 
 import numpy as np
 
-from polarbevdet.data.annotation_join import RACK_LABEL, AnnotationJoin, KeyIndex
+from polarbevdet.data.annotation_join import RACK_LABEL, AnnotationJoin, KeyIndex, unique_upper
 from polarbevdet.data.annotation_parse import decode_part
 from polarbevdet.data.annotations import FlatAnnotations, devkit_velocity
 from polarbevdet.data.classes import DETECTION_CLASSES
-from polarbevdet.data.info_columns import decode
+from polarbevdet.data.info_columns import decode, trimmed_bytes
 from polarbevdet.data.table_text import chunk, chunk_bounds
 from polarbevdet.data.tables import NuScenesTables, gc_paused
 from polarbevdet.utils.forked import SharedBuffer, fork_allowed, kill_child, receive_message, send_message, spawn
+
 
 class Chunks:
     """Where the rows of each decoded chunk start among all rows (file order), and the last rows resolved."""
@@ -143,8 +144,8 @@ class SelectedAnnotations:
     velocity = property(lambda self: self._c.velocity[self._d])
     num_lidar_pts = property(lambda self: self._c.num_lidar_pts[self._d])
     num_radar_pts = property(lambda self: self._c.num_radar_pts[self._d])
-    instance_token = property(lambda self: _trimmed(self._c.instance_token[self._d]))
-    token = property(lambda self: _trimmed(self._c.token[self._d]))
+    instance_token = property(lambda self: trimmed_bytes(self._c.instance_token[self._d]))
+    token = property(lambda self: trimmed_bytes(self._c.token[self._d]))
 
 
 def _first_seen(code: np.ndarray, vocab: list[str]) -> tuple[np.ndarray, list[str]]:
@@ -154,11 +155,6 @@ def _first_seen(code: np.ndarray, vocab: list[str]) -> tuple[np.ndarray, list[st
     remap = np.zeros(len(vocab), dtype=np.int16)
     remap[order] = np.arange(order.size, dtype=np.int16)
     return remap[code], [vocab[i] for i in order.tolist()]
-
-
-def _trimmed(tokens: np.ndarray) -> np.ndarray:
-    """'S32' tokens as `info_columns.bytes_array` stores them (width of the longest: 32, or 1 when empty)."""
-    return tokens if tokens.size else np.zeros(0, dtype="S1")
 
 
 # -- linking the joined parts -------------------------------------------------------------------------------------
@@ -179,13 +175,6 @@ def _joined(parts_: list[dict[str, Any]]) -> dict[str, Any]:
             arrays = [p[name] for p in parts_]
             out[name] = Parted(arrays, chunks) if name in PARTED else np.concatenate(arrays)
     return out
-
-
-def _unique_upper(*keys: np.ndarray) -> bool:
-    """No two of the (N, 2) `hex_keys` share their upper half (then no token repeats; `KeyIndex.unique`)."""
-    hi = np.concatenate([k[:, 0] for k in keys])
-    hi.sort()
-    return bool((hi[1:] != hi[:-1]).all())
 
 
 def _chain_neighbours(instance: np.ndarray, when: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -224,7 +213,7 @@ def build_columns(join: AnnotationJoin, parts_: list[dict[str, Any]]) -> Annotat
     rows, trans = p["sample_row"], p["translation"]
     n = len(rows)
     token_key = p.pop("token_key")
-    if not _unique_upper(token_key, p["dropped_token_key"]):
+    if not unique_upper(token_key, p["dropped_token_key"]):
         return None
     # A consistent table chains each instance's annotations in time: one sort gives every prev and next, each
     # verified against the token in its field; the rest (if any) are searched among all tokens, dropped ones too.
@@ -274,7 +263,7 @@ def annotation_columns(dataroot: str | os.PathLike, version: str) -> AnnotationC
 
 def _read(tables: NuScenesTables) -> Any:
     """The text of `sample_annotation.json` as a private (copy-on-write) memory map: no copy of the file, and
-    writable in place for `annotation_parse.chunk`; None if it cannot be mapped (general path)."""
+    writable in place for `table_text.chunk`; None if it cannot be mapped (general path)."""
     try:
         with open(Path(tables.table_dir) / "sample_annotation.json", "rb") as f:
             return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_COPY)
@@ -441,12 +430,12 @@ class AnnotationColumnsLoader:
             os.close(self._queue)
             if finished:
                 os.waitpid(pid, 0)
-            else:  # stopped early: the child may be blocked on the pipe (closed by the `with` above)
+            else:  # stopped early: the child may be blocked on the pipe (closed above)
                 kill_child(pid, None)
         if not ok or join is None or len(got) != len(self._bounds) - 1:
             return None
         columns = build_columns(join, [got[j] for j in range(len(got))])
-        self._shared = None  # the child's arrays were copied into the columns
+        self._shared = None  # the columns keep views into it where they hold the child's arrays
         return columns
 
     def _receive(self, f) -> tuple[dict, dict]:

@@ -58,6 +58,13 @@ class KeyIndex:
         return np.repeat(self.find(q[starts]), np.diff(np.append(starts, len(q))))
 
 
+def unique_upper(*keys: np.ndarray) -> bool:
+    """No two of these (N, 2) `hex_keys` together share their upper half (`KeyIndex.unique`, without an index)."""
+    hi = np.concatenate([np.asarray(k, dtype=np.uint64).reshape(-1, 2)[:, 0] for k in keys])
+    hi.sort()
+    return bool((hi[1:] != hi[:-1]).all())
+
+
 def _keys_of(index: KeyIndex) -> np.ndarray:
     """The (N, 2) keys of `index` in their original order."""
     keys = np.empty((len(index.order), 2), dtype=np.uint64)

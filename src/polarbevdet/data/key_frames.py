@@ -26,7 +26,7 @@ from typing import Callable
 import msgspec
 import numpy as np
 
-from polarbevdet.data.annotation_join import KeyIndex, hex_tokens
+from polarbevdet.data.annotation_join import KeyIndex, hex_tokens, unique_upper
 from polarbevdet.data.selection import NUM_SLOTS, KeyFrames, Selection
 from polarbevdet.data.table_text import TableText, chunk, chunk_bounds, hex_keys
 from polarbevdet.data.tables import NuScenesTables, all_plain_relative
@@ -174,7 +174,7 @@ class KeyFrameTables:
         this process reads sample_data)."""
         sample_data = _chunks(Path(table_dir) / "sample_data.json", _sample_data_chunk, SAMPLE_DATA_FIELDS,
                               _SAMPLE_DATA_TEXT)
-        if sample_data is None or not KeyIndex(sample_data.pop("token_key")).unique:
+        if sample_data is None or not unique_upper(sample_data.pop("token_key")):
             return None  # a repeated sample_data token
         ego = ego_pose() if ego_pose is not None else ego_pose_columns(table_dir)
         if ego is None:

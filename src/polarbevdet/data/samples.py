@@ -42,6 +42,7 @@ from polarbevdet.errors import UserError
 from polarbevdet.geometry.transforms import quat_to_matrix, quat_x_axis
 from polarbevdet.utils.progress import ProgressSteps
 
+
 def _rotations(quats: np.ndarray, what: list[str], field: str) -> np.ndarray:
     """(n, 4) w, x, y, z -> (n, 3, 3); zero quaternions are bad input."""
     norm = np.linalg.norm(quats, axis=-1)

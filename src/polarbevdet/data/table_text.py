@@ -243,22 +243,29 @@ def chunk_bounds(data: Any, chunks: int) -> list[int] | None:
     return [*bounds, last]
 
 
-def _comma_after(data: Any, a: np.ndarray, outside: int, last: int) -> int | None:
-    """The first ',' between two records after position `outside` (which is outside any string), or None."""
-    pos = outside
+def _braces_before_commas(data: Any, start: int, last: int):
+    """(position of '}', position of ',') of each '}' from `start` on that a ',' follows (whitespace between);
+    at most 64 braces are looked at."""
+    pos = start
     for _ in range(64):
         brace = data.find(b"}", pos, last)
         if brace < 0:
-            return None
+            return
         j = brace + 1
         while data[j] in b" \t\r\n":
             j += 1
         if data[j] == COMMA:
-            if data.find(b"\\", outside, brace) >= 0:
-                return None  # an escape: quotes alone no longer tell strings apart
-            if np.count_nonzero(a[outside:brace] == QUOTE) % 2 == 0:  # outside strings
-                return j
+            yield brace, j
         pos = brace + 1
+
+
+def _comma_after(data: Any, a: np.ndarray, outside: int, last: int) -> int | None:
+    """The first ',' between two records after position `outside` (which is outside any string), or None."""
+    for brace, comma in _braces_before_commas(data, outside, last):
+        if data.find(b"\\", outside, brace) >= 0:
+            return None  # an escape: quotes alone no longer tell strings apart
+        if np.count_nonzero(a[outside:brace] == QUOTE) % 2 == 0:  # outside strings
+            return comma
     return None
 
 
@@ -269,21 +276,13 @@ def _bounds_by_parity(data: Any, a: np.ndarray, chunks: int, first: int, last: i
     bounds, quotes, counted = [first], 0, 0
     for k in range(1, max(int(chunks), 1)):
         start = max(first + 1, int(len(data) * k / chunks), bounds[-1] + 1)
-        for _ in range(64):
-            pos = data.find(b"}", start)
-            if pos < 0 or pos >= last:
+        for brace, comma in _braces_before_commas(data, start, last):
+            quotes += sum(int(np.count_nonzero(a[i:min(i + (1 << 24), brace)] == QUOTE))
+                          for i in range(counted, brace, 1 << 24))
+            counted = brace
+            if quotes % 2 == 0:  # outside strings
+                bounds.append(comma)
                 break
-            j = pos + 1
-            while data[j] in b" \t\r\n":
-                j += 1
-            if data[j] == COMMA:
-                quotes += sum(int(np.count_nonzero(a[i:min(i + (1 << 24), pos)] == QUOTE))
-                              for i in range(counted, pos, 1 << 24))
-                counted = pos
-                if quotes % 2 == 0:  # outside strings
-                    bounds.append(j)
-                    break
-            start = pos + 1
     return [*bounds, last]
 
 
