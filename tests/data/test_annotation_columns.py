@@ -71,40 +71,9 @@ def test_forked_prepare_writes_the_same_files(tmp_path, realgt_minival):
     assert outs["1"] == outs["0"] == outs["general"]
 
 
-def test_inconsistent_links_give_the_general_path_velocities(tmp_path, realgt_minival):
-    """`next` is found through the annotation whose `prev` we are only where the table says so: a chain with a
-    skipped link (a.next = c while b.prev = a) and a one-sided link (b.prev = "" while a.next = b) give the
-    general path's velocities."""
-    import shutil
-
-    root = tmp_path / "links"
-    shutil.copytree(realgt_minival, root)
-    path = root / "v1.0-mini" / "sample_annotation.json"
-    records = json.loads(path.read_text())
-    by_token = {r["token"]: r for r in records}
-    chains = [r for r in records if r["prev"] == "" and r["next"] and by_token[r["next"]]["next"]]
-    a, a2 = chains[0], chains[1]
-    b = by_token[a["next"]]
-    a["next"] = b["next"]  # skips b; b.prev still names a
-    b2 = by_token[a2["next"]]
-    b2["prev"] = ""  # a2.next still names b2
-    path.write_text(json.dumps(records, indent=0))
-    tables = NuScenesTables(root, "v1.0-mini")
-    tokens = [s["token"] for s in tables.table("sample")]
-    columns = annotation_columns(root, "v1.0-mini")
-    assert columns is not None
-    fast = load_annotations_flat(tables, tokens, columns=columns)
-    ref = load_annotations_flat(NuScenesTables(root, "v1.0-mini"), tokens)
-    np.testing.assert_array_equal(fast.velocity, ref.velocity)
-    changed = [ref.tokens.index(t) for t in (a["token"], b2["token"])]
-    assert np.isfinite(ref.velocity[changed]).all()
-
-
-def test_links_outside_the_time_order_of_an_instance_are_found_by_token(tmp_path, realgt_minival):
-    """prev / next come from one sort of each instance's annotations in time, checked token by token: links that
-    do not follow that order (a chain relinked backwards, a link to another instance, a link to the annotation two
-    samples on, a table in shuffled order) are searched for and give the general path's velocities."""
-    import random
+def _relinked(tmp_path: Path, realgt_minival: Path, edit) -> tuple:
+    """The real table with `edit(records, by_token, chains)` applied (chains: annotations that start a chain of at
+    least three), read by the fast path and by the general path: (fast, reference) `FlatAnnotations`."""
     import shutil
 
     root = tmp_path / "relinked"
@@ -113,27 +82,59 @@ def test_links_outside_the_time_order_of_an_instance_are_found_by_token(tmp_path
     records = json.loads(path.read_text())
     by_token = {r["token"]: r for r in records}
     chains = [r for r in records if r["prev"] == "" and r["next"] and by_token[r["next"]]["next"]]
-    a, b = chains[0], by_token[chains[0]["next"]]
-    c = by_token[b["next"]]
-    a["next"], b["prev"] = "", ""  # backwards: c -> b -> a in the links, a, b, c in time
-    c["prev"], c["next"], b["next"] = "", b["token"], a["token"]
-    b["prev"], a["prev"] = c["token"], b["token"]
-    d, e = chains[1], chains[2]  # d.next names e's successor (another instance)
-    d["next"] = e["next"]
-    f = chains[3]  # f.next skips one
-    f["next"] = by_token[f["next"]]["next"]
-    random.Random(0).shuffle(records)
+    edit(records, by_token, chains)
     path.write_text(json.dumps(records, indent=0))
     tables = NuScenesTables(root, "v1.0-mini")
     tokens = [s["token"] for s in tables.table("sample")]
     columns = annotation_columns(root, "v1.0-mini")
     assert columns is not None
-    fast = load_annotations_flat(tables, tokens, columns=columns)
-    ref = load_annotations_flat(NuScenesTables(root, "v1.0-mini"), tokens)
+    return (load_annotations_flat(tables, tokens, columns=columns),
+            load_annotations_flat(NuScenesTables(root, "v1.0-mini"), tokens))
+
+
+def test_inconsistent_links_give_the_general_path_velocities(tmp_path, realgt_minival):
+    """`next` is found through the annotation whose `prev` we are only where the table says so: a chain with a
+    skipped link (a.next = c while b.prev = a) and a one-sided link (b.prev = "" while a.next = b) give the
+    general path's velocities."""
+    changed = []
+
+    def edit(records, by_token, chains):
+        a, a2 = chains[0], chains[1]
+        a["next"] = by_token[a["next"]]["next"]  # skips b; b.prev still names a
+        b2 = by_token[a2["next"]]
+        b2["prev"] = ""  # a2.next still names b2
+        changed.extend([a["token"], b2["token"]])
+
+    fast, ref = _relinked(tmp_path, realgt_minival, edit)
+    np.testing.assert_array_equal(fast.velocity, ref.velocity)
+    assert np.isfinite(ref.velocity[[ref.tokens.index(t) for t in changed]]).all()
+
+
+def test_links_outside_the_time_order_of_an_instance_are_found_by_token(tmp_path, realgt_minival):
+    """prev / next come from one sort of each instance's annotations in time, checked token by token: links that
+    do not follow that order (a chain relinked backwards, a link to another instance, a link to the annotation two
+    samples on, a table in shuffled order) are searched for and give the general path's velocities."""
+    import random
+
+    changed = []
+
+    def edit(records, by_token, chains):
+        a, b = chains[0], by_token[chains[0]["next"]]
+        c = by_token[b["next"]]
+        a["next"], b["prev"] = "", ""  # backwards: c -> b -> a in the links, a, b, c in time
+        c["prev"], c["next"], b["next"] = "", b["token"], a["token"]
+        b["prev"], a["prev"] = c["token"], b["token"]
+        d, e = chains[1], chains[2]  # d.next names e's successor (another instance)
+        d["next"] = e["next"]
+        f = chains[3]  # f.next skips one
+        f["next"] = by_token[f["next"]]["next"]
+        random.Random(0).shuffle(records)
+        changed.extend([a["token"], c["token"], d["token"], f["token"]])
+
+    fast, ref = _relinked(tmp_path, realgt_minival, edit)
     assert fast.tokens == ref.tokens
     np.testing.assert_array_equal(fast.velocity, ref.velocity)
-    changed = [ref.tokens.index(t) for t in (a["token"], c["token"], d["token"], f["token"])]
-    assert np.isfinite(ref.velocity[changed]).all()
+    assert np.isfinite(ref.velocity[[ref.tokens.index(t) for t in changed]]).all()
 
 
 @pytest.mark.parametrize("mode", ["columns", "none", "not asked", "cancel"])
