@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from polarbevdet.data.table_text import hex_keys
+from polarbevdet.data.table_text import NIBBLE, hex_keys
 from polarbevdet.data.annotations import RACK, instance_classes
 from polarbevdet.data.classes import ATTRIBUTE_SET, DETECTION_CLASSES
 from polarbevdet.data.info_columns import bytes_array
@@ -82,9 +82,7 @@ def hex_tokens(strings: list[Any]) -> np.ndarray | None:
         return None
     if arr.dtype != np.dtype("S32") and arr.size:
         return None
-    ok = np.zeros(256, dtype=bool)
-    ok[np.frombuffer(b"0123456789abcdef", dtype=np.uint8)] = True
-    return arr if ok[arr.view(np.uint8)].all() else None
+    return arr if (NIBBLE[arr.view(np.uint8)] < 16).all() else None  # a shorter one's padding (0) fails too
 
 
 @dataclass
