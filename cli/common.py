@@ -39,7 +39,7 @@ def _default_metavar(param) -> str:
         is_path = kind == "path"
     if is_path:
         return "DIR" if name in _FOLDER_OPTIONS or name.endswith("dir") else "FILE"
-    return {"integer": "N", "float": "X"}.get(kind, "TEXT")
+    return {"integer": "N", "int": "N", "float": "X"}.get(kind, "TEXT")
 
 
 def _vocabulary_metavars(params: list) -> list:

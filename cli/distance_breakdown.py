@@ -22,29 +22,33 @@ def register(app: typer.Typer) -> None:
     @app.command("distance-breakdown")
     def distance_breakdown(
         results: Optional[List[str]] = typer.Option(
-            None, "--results", help="NAME=R.json: a nuScenes results file and its label (repeatable; one "
-                                    "colour per input)."),
+            None, "--results", metavar="NAME=R",
+            help="NAME=R.json: a nuScenes results file and its label (repeatable; one colour per input)."),
         checkpoint: Optional[List[str]] = typer.Option(
             None, "--checkpoint", metavar="NAME=C",
             help="NAME=C: a polarbev train checkpoint (file or run directory), run on the split (needs --infos); "
                  "its results go to predictions/NAME/ in the output folder (repeatable)."),
         infos: Optional[Path] = typer.Option(
-            None, "--infos", help="with --checkpoint: prepare-data's folder (infos_<split>.npz)."),
+            None, "--infos", metavar="DIR", help="with --checkpoint: prepare-data's folder (infos_<split>.npz)."),
         dataroot: Optional[Path] = typer.Option(
-            None, "--dataroot", help="nuScenes dataroot (holds <version>/). Default: the embedded data_samples/."),
+            None, "--dataroot", metavar="DIR",
+            help="nuScenes dataroot (holds <version>/). Default: the embedded data_samples/."),
         version: Optional[str] = typer.Option(
-            None, "--version", help="version folder, e.g. v1.0-trainval. Default: the dataroot's only one."),
+            None, "--version", metavar="NAME",
+            help="version folder, e.g. v1.0-trainval. Default: the dataroot's only one."),
         split: str = typer.Option(
-            ..., "--split", help="split to score, as for polarbev eval: a predefined nuScenes split, a name of "
-                                 "<version>/splits.json, or a name of --split-file."),
+            ..., "--split", metavar="NAME",
+            help="split to score, as for polarbev eval: a predefined nuScenes split, a name of "
+                 "<version>/splits.json, or a name of --split-file."),
         split_file: Optional[Path] = typer.Option(
-            None, "--split-file", help='JSON {"name": \\[scene names]}: evaluate its split --split.'),
-        bins: str = typer.Option(DEFAULT_BINS, "--bins", help="ego-distance edges in metres (as eval "
-                                                             "--distance-bins; 'inf' allowed last)."),
-        batch_size: int = typer.Option(4, "--batch-size", help="with --checkpoint: inference batch size."),
+            None, "--split-file", metavar="FILE", help='JSON {"name": \\[scene names]}: evaluate its split --split.'),
+        bins: str = typer.Option(DEFAULT_BINS, "--bins", metavar="LIST",
+                                 help="ego-distance edges in metres (as eval --distance-bins; 'inf' allowed last)."),
+        batch_size: int = typer.Option(4, "--batch-size", metavar="N",
+                                       help="with --checkpoint: inference batch size."),
         device: Optional[str] = typer.Option(None, "--device", metavar="DEVICE",
                                              help="with --checkpoint: cpu, cuda or cuda:N."),
-        out: Path = typer.Option(..., "--out", help="folder for distance_breakdown.csv and .png."),
+        out: Path = typer.Option(..., "--out", metavar="DIR", help="folder for distance_breakdown.csv and .png."),
     ) -> None:
         """AP per ego-distance interval of each input, exactly as polarbev eval --distance-bins."""
         from polarbevdet.analysis.bins import parse_bins

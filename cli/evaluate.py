@@ -85,7 +85,12 @@ def register(app: typer.Typer) -> None:
         revolve: bool = typer.Option(
             False, "--revolve", help="with --checkpoint: the revolving test: every image is fed at its clockwise "
                                      "neighbour's camera slot, predictions are rotated back (docs/analysis.md)."),
-        revolve_step: int = typer.Option(1, "--revolve-step", metavar="K", help="camera slots to revolve by."),
+        revolve_step: Optional[int] = typer.Option(
+            None, "--revolve-step", metavar="K", help="with --revolve: camera slots to turn the rig by (default 1; "
+                                                      "K x 60 degrees clockwise)."),
+        revolve_mode: Optional[str] = typer.Option(
+            None, "--revolve-mode", metavar="NAME", help="with --revolve: rig (default) or slots, as for revolve-test "
+                                                         "(docs/analysis.md)."),
         device: Optional[str] = typer.Option(None, "--device", metavar="DEVICE", help="with --checkpoint: cpu, "
                                                                                       "cuda or cuda:N."),
     ) -> None:
@@ -100,6 +105,9 @@ def register(app: typer.Typer) -> None:
         from polarbevdet.utils.outdir import OutputFolder
         from polarbevdet_cli.common import input_file
 
+        from polarbevdet.inference.revolve_options import check_revolve_options
+
+        step, mode = check_revolve_options(revolve=revolve, step=revolve_step, mode=revolve_mode)
         if checkpoint is not None:
             from polarbevdet_cli.evaluate_checkpoint import run_checkpoint_eval
 
@@ -108,7 +116,7 @@ def register(app: typer.Typer) -> None:
             run_checkpoint_eval(checkpoint=checkpoint, infos=infos, dataroot=dataroot, version=version, split=split,
                                 split_file=split_file, out=out, distance_bins=distance_bins, config=config,
                                 batch_size=batch_size, format_only=format_only, use_ema=not no_ema,
-                                revolve_step=revolve_step if revolve else 0, device=device)
+                                revolve_step=step, revolve_mode=mode, device=device)
             return
         if results is None:
             raise UserError("--results or --checkpoint: give the nuScenes results JSON to evaluate, or a checkpoint")
@@ -117,6 +125,9 @@ def register(app: typer.Typer) -> None:
             if used:
                 raise UserError(f"{flag} needs --checkpoint")
         res = input_file(results, option="--results", what="results file")
+        from polarbevdet.eval.results import check_results_file_kind
+
+        check_results_file_kind(res)  # a checkpoint passed as --results: say so, before any token is looked for
         sf = input_file(split_file, option="--split-file", what="split file") if split_file is not None else None
         cfg_file = input_file(config, option="--config", what="config file") if config is not None else None
         folder = OutputFolder(out, command="eval", inputs=[p for p in (res, sf, cfg_file) if p is not None])

@@ -14,7 +14,7 @@ from polarbevdet.errors import UserError
 def run_checkpoint_eval(*, checkpoint: str, infos: str | None, dataroot: str | None, version: str | None,
                         split: str, split_file: str | None, out: str, distance_bins: str | None,
                         config: str | None, batch_size: int, format_only: bool, use_ema: bool, revolve_step: int,
-                        device: str | None) -> None:
+                        device: str | None, revolve_mode: str = "rig") -> None:
     from polarbevdet.data.dataroot import resolve_dataroot
     from polarbevdet.engine.checkpoint import resolve_checkpoint
     from polarbevdet.engine.distributed import resolve_device
@@ -30,8 +30,6 @@ def run_checkpoint_eval(*, checkpoint: str, infos: str | None, dataroot: str | N
         raise UserError("--checkpoint needs --infos: the prepare-data folder of the split to run on")
     if batch_size <= 0:
         raise UserError(f"--batch-size {batch_size}: expected a positive integer")
-    if revolve_step < 0:
-        raise UserError(f"--revolve-step {revolve_step}: expected a number of camera slots >= 1")
     sf = input_file(split_file, option="--split-file", what="split file") if split_file is not None else None
     cfg_file = input_file(config, option="--config", what="config file") if config is not None else None
     ckpt_path = Path(checkpoint)
@@ -44,17 +42,21 @@ def run_checkpoint_eval(*, checkpoint: str, infos: str | None, dataroot: str | N
     resolve_device(device)
     resolve_split_infos(infos, split, dataroot=root, version=ver, split_file=sf)  # fails before the model builds
     ckpt = resolve_checkpoint(ckpt_path)  # a missing or corrupt checkpoint: one line, nothing written
+    if ckpt.skipped_note():  # a torn newest checkpoint of a run directory: one clear line, then the older one
+        import sys
+
+        print(f"warning: --checkpoint {ckpt_path}: {ckpt.skipped_note()}", file=sys.stderr)
     with folder as tmp:
         ev = evaluate_checkpoint(checkpoint=ckpt, infos=infos, dataroot=root, version=ver, split=split,
                                  split_file=sf, out_dir=tmp, batch_size=batch_size, device=device, use_ema=use_ema,
                                  format_only=format_only, distance_bins=bins, detection_cfg=cfg,
-                                 revolve_step=revolve_step)
+                                 revolve_step=revolve_step, revolve_mode=revolve_mode)
         names = [RESULTS_NAME]
         if ev.result is not None:
             names += [p.name for p in write_report(ev.result, tmp)]
     pred = ev.prediction
-    weights = "EMA" if use_ema else "raw"
-    view = f", revolved by {revolve_step} slot(s)" if revolve_step else ""
+    weights = "EMA" if use_ema and ckpt.has_ema() else "raw"
+    view = f", revolved by {revolve_step} slot(s), mode {revolve_mode}" if revolve_step else ""
     print(f"inference: {pred.samples} samples in {pred.seconds:.1f} s = {pred.samples_per_s:.2f} samples/s, "
           f"{pred.boxes} boxes ({ckpt.preset} step {ev.step}, {weights} weights{view})")
     if ev.result is not None:

@@ -18,16 +18,17 @@ def register(app: typer.Typer) -> None:
     @app.command("grid-density")
     def grid_density(
         preset: Optional[List[str]] = typer.Option(
-            None, "--preset", help="model preset whose grid to include (repeatable), e.g. paper-r50-polar, "
-                                   "tiny-cartesian."),
+            None, "--preset", metavar="NAME",
+            help="model preset whose grid to include (repeatable), e.g. paper-r50-polar, tiny-cartesian."),
         grid: Optional[List[str]] = typer.Option(
-            None, "--grid", help="grid spec (repeatable): polar:NTxNR:RMIN-RMAX (azimuth x radius bins over "
-                                 "RMIN-RMAX m, or polar:NTxNR:RMAX from 0), cartesian:NXxNY:H (the square ±H m) "
-                                 "or cartesian:NXxNY:X0,X1,Y0,Y1. Default (no --preset/--grid): the paper's "
-                                 "cartesian:128x128:51.2 and polar:256x64:0-51.2."),
-        bins: str = typer.Option(DEFAULT_BINS, "--bins", help="distance-interval edges in metres, strictly "
-                                                             "increasing and finite."),
-        out: Path = typer.Option(..., "--out", help="folder for grid_density.csv and grid_density.png."),
+            None, "--grid", metavar="SPEC",
+            help="grid spec (repeatable): polar:NTxNR:RMIN-RMAX (azimuth x radius bins over RMIN-RMAX m, or "
+                 "polar:NTxNR:RMAX from 0), cartesian:NXxNY:H (the square ±H m) or cartesian:NXxNY:X0,X1,Y0,Y1. "
+                 "Default (no --preset/--grid): the paper's cartesian:128x128:51.2 and polar:256x64:0-51.2."),
+        bins: str = typer.Option(DEFAULT_BINS, "--bins", metavar="LIST",
+                                 help="distance-interval edges in metres, strictly increasing and finite."),
+        out: Path = typer.Option(..., "--out", metavar="DIR",
+                                 help="folder for grid_density.csv and grid_density.png."),
     ) -> None:
         """Grid density: BEV cells per m² of each grid in each distance interval, from exact areas."""
         from polarbevdet.analysis.bins import parse_bins

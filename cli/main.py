@@ -54,33 +54,46 @@ def _root(
     """PolarBEVDet experiments and nuScenes tooling (pure PyTorch)."""
 
 
-def _interrupted(exc: BaseException | None) -> bool:
-    """Whether an exception was caused by Ctrl-C (typer turns KeyboardInterrupt into exit status 130)."""
+def _interrupt_of(exc: BaseException | None) -> KeyboardInterrupt | None:
+    """The Ctrl-C / SIGTERM behind an exception (click turns KeyboardInterrupt into Abort and exit status 1); a
+    command that already reported its interrupt raises its exit `from None`, which ends the search."""
     seen = set()
     while exc is not None and id(exc) not in seen:
         if isinstance(exc, KeyboardInterrupt):
-            return True
+            return exc
         seen.add(id(exc))
-        exc = exc.__cause__ or exc.__context__
-    return False
+        exc = exc.__cause__ if (exc.__cause__ is not None or exc.__suppress_context__) else exc.__context__
+    return None
+
+
+def _report_interrupt(exc: KeyboardInterrupt) -> int:
+    code = getattr(exc, "exit_code", 130)  # SIGTERM (utils.signals.Terminated): 143
+    print("terminated" if code == 143 else "interrupted", file=sys.stderr)
+    return code
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; bad input exits with status 2 and a one-line message, without a traceback."""
+    from polarbevdet.utils.signals import terminate_as_interrupt
+
+    with terminate_as_interrupt():  # SIGTERM unwinds like Ctrl-C: staging folders are removed, exit status 143
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     try:
         app(args=argv, prog_name="polarbev")  # standalone: usage errors exit 2 by themselves
     except SystemExit as exc:  # typer/click end every run with SystemExit; return its status instead
         code = exc.code
-        if _interrupted(exc):
-            print("interrupted", file=sys.stderr)
-            return 130
+        interrupt = _interrupt_of(exc)
+        if interrupt is not None:
+            return _report_interrupt(interrupt)
         return code if isinstance(code, int) else (0 if code is None else 1)
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        return _report_interrupt(exc)
     return 0
 
 

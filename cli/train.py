@@ -25,19 +25,24 @@ def register(app: typer.Typer) -> None:
         recipe: Optional[str] = typer.Option(
             None, "--recipe", metavar="NAME", help="training recipe: paper-24e, paper-60e, tiny-cpu (default: "
                                                    "tiny-cpu for tiny-* presets, else paper-24e)."),
-        infos: Path = typer.Option(..., "--infos", metavar="DIR", help="folder of prepare-data's info files "
-                                                                       "(or one infos_<split>.npz file)."),
+        infos: Optional[Path] = typer.Option(
+            None, "--infos", metavar="DIR", help="folder of prepare-data's info files (or one infos_<split>.npz "
+                                                 "file); required unless --resume (default: the run's)."),
         dataroot: Optional[Path] = typer.Option(
             None, "--dataroot", metavar="DIR", help="nuScenes dataroot with the images and LiDAR files. "
                                                     "Default: the embedded data_samples/."),
-        split: str = typer.Option("train", "--split", metavar="NAME", help="split to train on (infos_<NAME>.npz)."),
+        split: Optional[str] = typer.Option(
+            None, "--split", metavar="NAME", help="split to train on (infos_<NAME>.npz; default train, on --resume "
+                                                  "the run's); with an info file, the split it must hold."),
         run_dir: Path = typer.Option(..., "--run-dir", metavar="DIR", help="folder for config, metrics, curves "
                                                                          "and checkpoints."),
         epochs: Optional[int] = typer.Option(None, "--epochs", metavar="N", help="epochs (default: the recipe's)."),
-        max_steps: Optional[int] = typer.Option(None, "--max-steps", metavar="N",
-                                                help="stop after N optimiser steps (the lr schedule spans them)."),
-        max_minutes: Optional[float] = typer.Option(None, "--max-minutes", metavar="M",
-                                                    help="stop (with a checkpoint) after M minutes of training."),
+        max_steps: Optional[int] = typer.Option(
+            None, "--max-steps", metavar="N", help="the run's length: N optimiser steps, whatever the epochs (the lr "
+                                                   "schedule spans them; stored, so --resume keeps it)."),
+        max_minutes: Optional[float] = typer.Option(
+            None, "--max-minutes", metavar="M", help="stop (with a checkpoint) when the run has trained M minutes "
+                                                     "(every session of a resumed run counts)."),
         batch_size: Optional[int] = typer.Option(None, "--batch-size", metavar="B",
                                                  help="samples per process and step (default: the recipe's)."),
         workers: Optional[int] = typer.Option(None, "--workers", metavar="N",
@@ -46,22 +51,30 @@ def register(app: typer.Typer) -> None:
                                              help="cpu, cuda or cuda:N (default: cuda when available)."),
         resume: bool = typer.Option(False, "--resume", help="continue the run in --run-dir from its newest valid "
                                                             "checkpoint, with the same data order and RNG state."),
+        init_from: Optional[Path] = typer.Option(
+            None, "--init-from", metavar="FILE", help="start a new run from this checkpoint's weights (a file or run "
+                                                      "directory; its EMA weights when present) with a fresh "
+                                                      "optimiser and schedule: fine-tuning."),
     ) -> None:
         """Train a detector: AdamW, EMA, clipping, AMP on CUDA, atomic checkpoints, exact resume, torchrun DDP."""
         from polarbevdet.engine.cli_request import build_train_request
         from polarbevdet.engine.loop import run_training
-        from polarbevdet.engine.step import TrainingDiverged
+        from polarbevdet.engine.step import TrainingDiverged, TrainingInterrupted
 
         request = build_train_request(
             preset=preset, overrides=list(set_ or []), recipe=recipe, infos=infos, dataroot=dataroot, split=split,
             run_dir=run_dir, epochs=epochs, max_steps=max_steps, max_minutes=max_minutes, batch_size=batch_size,
-            workers=workers, device=device, resume=resume, command=["polarbev", *sys.argv[1:]])
+            workers=workers, device=device, resume=resume, command=["polarbev", *sys.argv[1:]], init_from=init_from)
         try:
             summary = run_training(request)
         except TrainingDiverged as exc:
             print(f"error: {exc}; the last good checkpoint is kept in {request.run_dir / 'checkpoints'}",
                   file=sys.stderr)
             raise typer.Exit(code=TrainingDiverged.exit_code) from None
+        except TrainingInterrupted as exc:
+            print(f"interrupted ({exc.signal_name}) at step {exc.step}: checkpoint {exc.checkpoint}; continue with "
+                  f"polarbev train --run-dir {request.run_dir} --resume", file=sys.stderr)
+            raise typer.Exit(code=exc.exit_code) from None
         if int(__import__("os").environ.get("RANK", "0")) == 0:
             from polarbevdet.engine.report import print_train_summary
 

@@ -75,6 +75,8 @@ def data_samples_infos(tmp_path_factory) -> Path:
     return out
 
 
-# A tiny, fast training configuration for engine tests (seconds per run on one CPU thread).
+# A tiny, fast training configuration for engine tests (seconds per run on one CPU thread). Its runs of a few
+# steps keep the recipe's whole 100-step warm-up (warmup_max_fraction=1): a tiny lr that leaves a freshly
+# initialised model's many low-score boxes, which the inference and analysis tests need to compare outputs.
 FAST_TRAIN_SET = ["data.image_size=64,160", "train.log_every=1", "train.checkpoint_every=2", "train.workers=0",
-                  "train.threads=1", "aux2d.mid_channels=16"]
+                  "train.threads=1", "aux2d.mid_channels=16", "train.optim.warmup_max_fraction=1"]

@@ -12,6 +12,7 @@ show that the pipeline works; `scripts/learn_synthetic.py` is the learning proof
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -41,6 +42,7 @@ def run_demo(*, out: str | os.PathLike, preset: str = "tiny-polar", minutes: flo
     root = Path(dataroot) if dataroot is not None else default_dataroot()
     version = detect_version(root)
     model_cfg = get_preset(preset)
+    check_demo_preset(preset, model_cfg)
     train_cfg = get_recipe(default_recipe(preset))
     folder = OutputFolder(out, command="demo")
     t0 = time.perf_counter()
@@ -50,14 +52,15 @@ def run_demo(*, out: str | os.PathLike, preset: str = "tiny-polar", minutes: flo
         train_split, eval_split = _demo_splits(root, version)
         # the run is bounded by time, not epochs: a short timing run sizes the schedule (warm-up, constant lr,
         # linear decay) to end inside `minutes`; --max-minutes only guards a machine that slows down
-        train_cfg.epochs = 100_000
-        common = dict(preset=preset, model_cfg=model_cfg, train_cfg=train_cfg,
-                      infos=infos / f"infos_{train_split}.npz", dataroot=root, device=device)
-        probe = run_training(TrainRequest(**common, run_dir=stage / "timing", max_steps=PROBE_STEPS, report=False))
+        common = dict(preset=preset, model_cfg=model_cfg, infos=infos / f"infos_{train_split}.npz", dataroot=root,
+                      device=device)
+        probe_cfg = dataclasses.replace(train_cfg, max_steps=PROBE_STEPS)
+        probe = run_training(TrainRequest(**common, train_cfg=probe_cfg, run_dir=stage / "timing", report=False))
         shutil.rmtree(stage / "timing")
         step_s = probe.elapsed_s / max(1, probe.step)
         steps = max(PROBE_STEPS, int(minutes * 60 * 0.95 / step_s))
-        summary = run_training(TrainRequest(**common, run_dir=stage / "run", max_steps=steps, max_minutes=minutes,
+        run_cfg = dataclasses.replace(train_cfg, max_steps=steps)
+        summary = run_training(TrainRequest(**common, train_cfg=run_cfg, run_dir=stage / "run", max_minutes=minutes,
                                             command=["polarbev", "demo"], report=report))
         ev = evaluate_checkpoint(checkpoint=stage / "run", infos=infos, dataroot=root, version=version,
                                  split=eval_split, out_dir=stage / "eval", device=device)
@@ -74,6 +77,18 @@ def run_demo(*, out: str | os.PathLike, preset: str = "tiny-polar", minutes: flo
         (stage / "demo_summary.json").write_text(json.dumps(doc, indent=2) + "\n")
     doc["out"] = str(folder.path)
     return doc
+
+
+def check_demo_preset(preset: str, model_cfg) -> None:
+    """The demo trains from scratch for minutes: a ResNet preset (the paper's, ~200 s per step on a CPU, and
+    without ImageNet weights) would not get past its timing run; those train with `polarbev train`."""
+    if model_cfg.image_encoder.arch != "tiny":
+        from polarbevdet.model.config import PRESETS
+
+        tiny = ", ".join(name for name in PRESETS if name.startswith("tiny"))
+        raise UserError(f"--preset {preset}: the demo trains a tiny preset from scratch in minutes ({tiny}); "
+                        f"{preset} ({model_cfg.image_encoder.arch}) needs ImageNet weights and hours: train it with "
+                        "polarbev train --set image_encoder.pretrained=FILE")
 
 
 def _demo_splits(root: Path, version: str) -> tuple[str, str]:

@@ -40,13 +40,16 @@ def test_newest_valid_skips_corrupt_and_temp_files(tmp_path):
         save_checkpoint(tmp_path / checkpoint_name(s), _payload(s))
     (tmp_path / checkpoint_name(6)).write_bytes(b"\x80\x02garbage")  # a torn newest file
     (tmp_path / f".{checkpoint_name(8)}.abc.tmp").write_bytes(b"partial")  # an interrupted write
-    with pytest.warns(UserWarning, match="skipping step_0000006.pt"):
-        ck = newest_valid_checkpoint(tmp_path)
+    ck = newest_valid_checkpoint(tmp_path)
     assert ck.step == 4
-    with pytest.warns(UserWarning):
-        assert resolve_checkpoint(tmp_path).step == 4
+    assert len(ck.skipped) == 1 and ck.skipped[0].startswith("step_0000006.pt (not a readable")
+    note = ck.skipped_note()
+    assert "\n" not in note and "step_0000006.pt" in note and "using step_0000004.pt (step 4)" in note
+    assert resolve_checkpoint(tmp_path).step == 4
     prune_checkpoints(tmp_path, keep=1)
     assert [s for s, _ in list_checkpoints(tmp_path)] == [6]
+    save_checkpoint(tmp_path / checkpoint_name(10), _payload(10))
+    assert newest_valid_checkpoint(tmp_path).skipped == []  # a valid newest file: nothing skipped
 
 
 def test_bad_files_are_one_line_errors(tmp_path):

@@ -55,6 +55,10 @@ def test_checkpoint_eval_equals_results_eval_of_its_own_file(trained_run, data_s
     a = json.loads((out / "metrics_summary.json").read_text())
     b = json.loads((again / "metrics_summary.json").read_text())
     a.pop("eval_time"), b.pop("eval_time")
+    source = a["meta"].pop("checkpoint")  # eval --checkpoint records which weights it scored
+    assert source == {"path": str(trained_run / "checkpoints" / "step_0000004.pt"), "preset": "tiny-polar", "step": 4,
+                      "weights": "ema"}
+    assert "checkpoint" not in b["meta"]
     assert a == b
     assert (out / "distance_breakdown.csv").read_text() == (again / "distance_breakdown.csv").read_text()
 

@@ -79,7 +79,10 @@ def global_to_ego(*, translation: np.ndarray, size_wlh: np.ndarray, rotation: np
 
 def load_views(*, records: Sequence[SampleRecord], tables: NuScenesTables, results: str | os.PathLike | None,
                score_thr: float, label: str = "") -> list[SampleView]:
-    """GT (+ predictions of `results`, validated against the dataroot) of each record, in the ego frame."""
+    """GT (+ predictions of `results`, validated against the dataroot) of each record, in the ego frame.
+
+    `label`: what the drawn key frames are called in messages, e.g. "scene scene-0061" -> "sample T of the
+    drawn scene scene-0061 has no entry in 'results'"."""
     from polarbevdet.eval.results import load_results
 
     tokens = [r.token for r in records]
@@ -88,7 +91,7 @@ def load_views(*, records: Sequence[SampleRecord], tables: NuScenesTables, resul
         if not Path(results).is_file():
             raise UserError(f"--results {results}: file not found")
         preds = load_results(results, split_tokens=tokens, known_tokens=tables.index("sample"), predefined=False,
-                             split_name=label)
+                             scope=f"the drawn {label}" if label else "the drawn key frames")
         pos = {t: i for i, t in enumerate(preds.sample_tokens)}
     views = []
     for r in records:

@@ -102,6 +102,10 @@ def load_checkpoint_input(c: CheckpointInput, *, option: str = "--checkpoint") -
         c.model_config = c.checkpoint.model_config()
     except UserError as exc:
         raise UserError(f"{option} {c.name}={c.path}: {exc}") from None
+    if c.checkpoint.skipped_note():  # a torn newest checkpoint of a run directory: said, not hidden
+        import sys
+
+        print(f"warning: {option} {c.name}={c.path}: {c.checkpoint.skipped_note()}", file=sys.stderr)
     return c
 
 

@@ -2,9 +2,11 @@
 
 Per sample (one PNG): top row CAM_FRONT_LEFT, CAM_FRONT, CAM_FRONT_RIGHT, bottom row CAM_BACK_LEFT,
 CAM_BACK, CAM_BACK_RIGHT (images as recorded, not mirrored), and on the right the BEV (forward up, left to
-the left) with the ego, range circles every 10 m, each camera's horizontal field of view and optionally the
-lines of the default polar grid (`PolarGrid()`: 256 azimuth x 64 radius bins over 0-51.2 m).
-GT is green (dashed where the box has no LiDAR/radar point, so the metric ignores it), predictions blue.
+the left) with the ego, range circles every 10 m, each camera's horizontal field of view, a key of the line
+styles and optionally the lines of a BEV grid (`grid_overlay`: a `PolarGrid`, every spoke and ring, or a
+`CartesianGrid`, its cell lines; either thinned to every k-th line where cells are under 0.8 m).
+GT is green (dashed where the box has no LiDAR/radar point, so the metric ignores it), predictions blue and
+labelled in the BEV with a short class name and their score ("car .82"); GT optionally with its class name.
 
 One projection: wireframes are `polarbevdet.model.heads.targets2d.project_edges` — the code that makes the
 2D auxiliary targets — with bev = key ego (`bev_T_cam = keyego_T_cam`), the camera's `pix_T_cam` and the
@@ -24,15 +26,23 @@ import numpy as np
 
 from polarbevdet.analysis.scene_view import SampleView
 from polarbevdet.data.augment import resize_matrix
-from polarbevdet.geometry.grids import PolarGrid
+from polarbevdet.data.classes import DETECTION_CLASSES
+from polarbevdet.geometry.grids import BEVGrid, CartesianGrid, PolarGrid
 
 LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
 GT_COLOUR, PRED_COLOUR = "#00d000", "#1f6fff"
+GT_TEXT_COLOUR, PRED_TEXT_COLOUR = "#80f080", "#90b8ff"  # lighter tints: small labels on the dark BEV
 IMAGE_WIDTH = 560  # display width of each camera panel (px)
 BEV_RANGE = 56.0  # m shown around the ego
 RANGE_CIRCLES = (10.0, 20.0, 30.0, 40.0, 50.0)
 GIF_WIDTH = 1400  # px; frames are downscaled from the PNGs
 GIF_FRAME_MS = 500
+GRID_COLOUR = "#8090a0"
+GRID_MIN_SPACING = 0.8  # m: finer grid lines are thinned to every k-th one (k = ceil(0.8 m / cell size))
+BOX_LABEL_SIZE = 5.5  # pt, class / score labels in the BEV
+SHORT_NAMES = {"car": "car", "truck": "truck", "bus": "bus", "trailer": "trailer",
+               "construction_vehicle": "cons", "pedestrian": "ped", "motorcycle": "moto", "bicycle": "bike",
+               "traffic_cone": "cone", "barrier": "barrier"}
 
 
 @dataclass
@@ -141,19 +151,94 @@ def _camera_fov_rays(panel: CameraPanel, width: int) -> list[np.ndarray]:
     return rays
 
 
-def _draw_bev(ax, view: SampleView, panels: Sequence[CameraPanel], *, grid_overlay: PolarGrid | None) -> None:
+def short_name(label: int) -> str:
+    """Detection class index -> the short name drawn in the BEV ("ped", "cone", ...)."""
+    name = DETECTION_CLASSES[int(label)] if 0 <= int(label) < len(DETECTION_CLASSES) else f"class {int(label)}"
+    return SHORT_NAMES.get(name, name)
+
+
+def box_label(label: int, score: float | None = None) -> str:
+    """"car .82": short class name and the score with two decimals ("1.00" for 1), or the name alone."""
+    if score is None:
+        return short_name(label)
+    s = f"{score:.2f}"
+    return f"{short_name(label)} {s[1:] if s.startswith('0') else s}"
+
+
+def overlay_grid(model_config=None) -> BEVGrid:
+    """The grid `--grid-overlay` draws: the model's (`ModelConfig.grid`) when one is known, else `PolarGrid()`."""
+    return model_config.grid.build() if model_config is not None else PolarGrid()
+
+
+def _every(step: float) -> int:
+    """Draw every k-th line of cells `step` m wide: lines at least `GRID_MIN_SPACING` apart."""
+    return max(1, math.ceil(GRID_MIN_SPACING / step - 1e-9))
+
+
+def _lines_at(lo: float, step: float, n: int, k: int) -> np.ndarray:
+    """Cell edges lo + i * step for i = 0, k, 2k, ... and always the last one (n) -> (L,)."""
+    idx = np.unique(np.append(np.arange(0, n + 1, k), n))
+    return lo + idx * step
+
+
+def _draw_grid(ax, grid: BEVGrid) -> str:
+    """Lines of `grid` in the BEV axes; returns what was drawn, for the key."""
+    from matplotlib.collections import LineCollection
+    from matplotlib.patches import Circle
+
+    style = {"colors": GRID_COLOUR, "linewidths": 0.3, "alpha": 0.45}
+    if isinstance(grid, CartesianGrid):
+        kx, ky = _every(grid.x_step), _every(grid.y_step)
+        xs = _lines_at(grid.x_min, grid.x_step, grid.n_x, kx)  # Lx
+        ys = _lines_at(grid.y_min, grid.y_step, grid.n_y, ky)  # Ly
+        vertical = np.stack([np.stack([xs, np.full_like(xs, grid.y_min)], -1),
+                             np.stack([xs, np.full_like(xs, grid.y_max)], -1)], axis=1)  # Lx, 2, 2
+        horizontal = np.stack([np.stack([np.full_like(ys, grid.x_min), ys], -1),
+                               np.stack([np.full_like(ys, grid.x_max), ys], -1)], axis=1)  # Ly, 2, 2
+        ax.add_collection(LineCollection(_bev(np.concatenate([vertical, horizontal])), **style))
+        thinned = f", 1 line in {max(kx, ky)} drawn" if max(kx, ky) > 1 else ""
+        return f"Cartesian grid {grid.n_x} x {grid.n_y}{thinned}"
+    th = -math.pi + np.arange(grid.n_azimuth) * grid.azimuth_step  # N_θ  column edges
+    spokes = np.stack([np.stack([grid.r_min * np.cos(th), grid.r_min * np.sin(th)], -1),
+                       np.stack([grid.r_max * np.cos(th), grid.r_max * np.sin(th)], -1)], axis=1)  # N_θ, 2, 2
+    ax.add_collection(LineCollection(_bev(spokes), **style))
+    k = _every(grid.radius_step)
+    for r in _lines_at(grid.r_min, grid.radius_step, grid.n_radius, k):
+        ax.add_patch(Circle((0, 0), r, fill=False, edgecolor=GRID_COLOUR, linewidth=0.3, alpha=0.45))
+    thinned = f", 1 ring in {k} drawn" if k > 1 else ""
+    return f"polar grid {grid.n_azimuth} x {grid.n_radius}, {grid.r_min:g}-{grid.r_max:g} m{thinned}"
+
+
+def _label_boxes(ax, fp: np.ndarray, texts: Sequence[str], colour: str, *, above: bool) -> None:
+    """One small text per footprint (M, 4, 2 plot coordinates): above its top corner or below its bottom one."""
+    for corners, text in zip(fp, texts):
+        k = int(np.argmax(corners[:, 1]) if above else np.argmin(corners[:, 1]))
+        ax.text(corners[k, 0], corners[k, 1] + (0.4 if above else -0.4), text, color=colour,
+                fontsize=BOX_LABEL_SIZE, ha="center", va="bottom" if above else "top", clip_on=True)
+
+
+def _draw_key(ax, grid_text: str | None) -> None:
+    """Legend of the BEV panel: what each line style and colour means."""
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=GT_COLOUR, lw=1.0, ls="-", label="GT with LiDAR/radar points (scored)"),
+               Line2D([], [], color=GT_COLOUR, lw=1.0, ls="--", label="GT without points (ignored by the metric)"),
+               Line2D([], [], color=PRED_COLOUR, lw=1.0, ls="-", label="prediction, labelled 'class score'"),
+               Line2D([], [], color="#e0c040", lw=0.8, alpha=0.7, label="camera field of view"),
+               Line2D([], [], color="#c8c8c8", lw=0.8, ls=":", label="range circles every 10 m")]
+    if grid_text is not None:
+        handles.append(Line2D([], [], color=GRID_COLOUR, lw=0.8, label=grid_text))
+    ax.legend(handles=handles, loc="lower left", fontsize=6, facecolor="#101418", edgecolor="#606060",
+              labelcolor="white", framealpha=0.85, handlelength=2.4)
+
+
+def _draw_bev(ax, view: SampleView, panels: Sequence[CameraPanel], *, grid_overlay: BEVGrid | None,
+              label_gt: bool = False) -> None:
     from matplotlib.collections import LineCollection, PolyCollection
     from matplotlib.patches import Circle, Rectangle
 
     ax.set_facecolor("#101418")
-    if grid_overlay is not None:
-        g = grid_overlay
-        th = -math.pi + np.arange(g.n_azimuth) * g.azimuth_step  # N_θ  column edges
-        spokes = np.stack([np.stack([g.r_min * np.cos(th), g.r_min * np.sin(th)], -1),
-                           np.stack([g.r_max * np.cos(th), g.r_max * np.sin(th)], -1)], axis=1)  # N_θ, 2, 2
-        ax.add_collection(LineCollection(_bev(spokes), colors="#8090a0", linewidths=0.3, alpha=0.35))
-        for r in g.r_min + np.arange(g.n_radius + 1) * g.radius_step:
-            ax.add_patch(Circle((0, 0), r, fill=False, edgecolor="#8090a0", linewidth=0.3, alpha=0.35))
+    grid_text = _draw_grid(ax, grid_overlay) if grid_overlay is not None else None
     for r in RANGE_CIRCLES:
         ax.add_patch(Circle((0, 0), r, fill=False, edgecolor="#c8c8c8", linewidth=0.7, alpha=0.6, linestyle=":"))
         ax.text(r * math.sin(math.radians(-40)), r * math.cos(math.radians(-40)), f"{r:g} m", color="#c8c8c8",
@@ -172,19 +257,36 @@ def _draw_bev(ax, view: SampleView, panels: Sequence[CameraPanel], *, grid_overl
                 front = 0.5 * (fp[mask][:, 0] + fp[mask][:, 3])  # midpoint of the front edge
                 centre = fp[mask].mean(axis=1)
                 ax.add_collection(LineCollection(np.stack([centre, front], 1), colors=colour, linewidths=0.9))
+    _label_boxes(ax, _bev(footprints(view.pred)),
+                 [box_label(lab, sc) for lab, sc in zip(view.pred_labels, view.pred_scores)], PRED_TEXT_COLOUR,
+                 above=True)
+    if label_gt:
+        _label_boxes(ax, _bev(footprints(view.gt)), [box_label(lab) for lab in view.gt_labels], GT_TEXT_COLOUR,
+                     above=False)
     ax.set_xlim(-BEV_RANGE, BEV_RANGE)
     ax.set_ylim(-BEV_RANGE, BEV_RANGE)
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
     ax.text(-BEV_RANGE + 1.5, BEV_RANGE - 1.5, "BEV (forward up)", color="white", fontsize=8, va="top")
+    _draw_key(ax, grid_text)
 
 
-def render_sample(view: SampleView, *, dataroot: str | os.PathLike, grid_overlay: bool = False,
-                  title: str = "", image_width: int = IMAGE_WIDTH):
-    """One figure: 2 x 3 cameras with wireframes + the BEV panel (module docstring)."""
+def _check_grid(grid_overlay) -> None:
+    if isinstance(grid_overlay, bool) or not (grid_overlay is None or isinstance(grid_overlay, (PolarGrid,
+                                                                                               CartesianGrid))):
+        raise TypeError(f"grid_overlay: expected a PolarGrid, a CartesianGrid or None, got {grid_overlay!r}")
+
+
+def render_sample(view: SampleView, *, dataroot: str | os.PathLike, grid_overlay: BEVGrid | None = None,
+                  label_gt: bool = False, title: str = "", image_width: int = IMAGE_WIDTH):
+    """One figure: 2 x 3 cameras with wireframes + the BEV panel (module docstring; its axes' label is "bev").
+
+    `grid_overlay`: the grid whose lines to draw in the BEV, or None. `label_gt`: class names on the GT too.
+    """
     from matplotlib.figure import Figure
 
+    _check_grid(grid_overlay)
     panels = camera_panels(view, dataroot=dataroot, width=image_width)
     by_channel = {p.channel: k for k, p in enumerate(panels)}
     gt_uv, gt_vis = project_wireframes(view.gt, panels)
@@ -201,13 +303,13 @@ def render_sample(view: SampleView, *, dataroot: str | os.PathLike, grid_overlay
                 continue
             k = by_channel[ch]
             ax = fig.add_axes((col * iw / width_px, 1 - (head + (row + 1) * ih) / height_px, iw / width_px,
-                               ih / height_px))
+                               ih / height_px), label=ch)
             wires = [(_wire_segments(gt_uv[k], gt_vis[k], view.gt_scored), GT_COLOUR, "solid"),
                      (_wire_segments(gt_uv[k], gt_vis[k], ~view.gt_scored), GT_COLOUR, "dashed"),
                      (_wire_segments(pr_uv[k], pr_vis[k], np.ones(len(view.pred), bool)), PRED_COLOUR, "solid")]
             _draw_camera(ax, panels[k], wires)
-    ax = fig.add_axes((3 * iw / width_px, 0, bev / width_px, bev / height_px))
-    _draw_bev(ax, view, panels, grid_overlay=PolarGrid() if grid_overlay else None)
+    ax = fig.add_axes((3 * iw / width_px, 0, bev / width_px, bev / height_px), label="bev")
+    _draw_bev(ax, view, panels, grid_overlay=grid_overlay, label_gt=label_gt)
     fig.text(0.005, 1 - 4 / height_px, title, color="white", fontsize=10, va="top")
     fig.text(0.995, 1 - 4 / height_px, f"GT ({len(view.gt)})", color=GT_COLOUR, fontsize=10, va="top", ha="right")
     if len(view.pred):
@@ -230,18 +332,23 @@ def write_gif(pngs: Sequence[Path], path: Path, *, width: int = GIF_WIDTH, frame
 
 
 def render_views(views: Sequence[SampleView], *, dataroot: str | os.PathLike, out_dir: Path,
-                 grid_overlay: bool = False, gif_name: str | None = None,
+                 grid_overlay: BEVGrid | None = None, label_gt: bool = False, gif_name: str | None = None,
                  image_width: int = IMAGE_WIDTH) -> list[dict]:
-    """Write `<scene>_<i>_<token>.png` per view (and `<gif_name>` of all frames); return one row per view."""
+    """Write `<scene>_<i>_<token>.png` per view (and `<gif_name>` of all frames); return one row per view.
+
+    `grid_overlay`: the grid to draw in every BEV panel (`overlay_grid`), or None; `label_gt`: as
+    `render_sample`."""
     from polarbevdet.analysis.plots import save_png
     from polarbevdet.utils.progress import progress
 
+    _check_grid(grid_overlay)
     rows, pngs = [], []
     for i, v in enumerate(progress(views, description="drawing samples", total=len(views))):
         r = v.record
         name = f"{r.scene_name}_{i:03d}_{r.token}.png"
         title = f"{r.scene_name}  sample {r.token}  t={r.timestamp}"
-        fig = render_sample(v, dataroot=dataroot, grid_overlay=grid_overlay, title=title, image_width=image_width)
+        fig = render_sample(v, dataroot=dataroot, grid_overlay=grid_overlay, label_gt=label_gt, title=title,
+                            image_width=image_width)
         save_png(fig, out_dir / name, dpi=100)
         pngs.append(out_dir / name)
         rows.append({"sample_token": r.token, "scene": r.scene_name, "timestamp": r.timestamp,

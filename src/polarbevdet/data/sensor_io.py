@@ -17,9 +17,14 @@ def read_lidar_points(path: str | os.PathLike) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: LiDAR file not found")
+    point_bytes = LIDAR_POINT_DIMS * np.dtype(np.float32).itemsize
+    size = path.stat().st_size  # bytes, not floats: a file cut inside a float would otherwise pass
+    if size == 0:
+        raise UserError(f"{path}: empty LiDAR file (0 bytes); expected {point_bytes} bytes per point")
+    if size % point_bytes:
+        raise UserError(f"{path}: size {size} bytes is not a multiple of {point_bytes} ({LIDAR_POINT_DIMS} float32 "
+                        "values per point); the file is truncated or not a nuScenes .pcd.bin")
     raw = np.fromfile(path, dtype=np.float32)
-    if raw.size % LIDAR_POINT_DIMS:
-        raise UserError(f"{path}: size {raw.size * 4} bytes is not a multiple of {LIDAR_POINT_DIMS} float32 values")
     return raw.reshape(-1, LIDAR_POINT_DIMS)
 
 
@@ -33,5 +38,6 @@ def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
     try:
         with Image.open(path) as im:
             return np.asarray(im.convert("RGB"))
-    except OSError as exc:
-        raise UserError(f"{path}: not a readable image ({exc})") from None
+    except (OSError, SyntaxError, ValueError) as exc:  # PIL: "image file is truncated (N bytes not processed)", "cannot identify ..."
+        why = "truncated" if "truncated" in str(exc) else str(exc)
+        raise UserError(f"{path}: not a readable image ({why})") from None

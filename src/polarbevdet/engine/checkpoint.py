@@ -14,8 +14,7 @@ from __future__ import annotations
 
 import os
 import re
-import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +33,21 @@ REQUIRED = ("format", "schema", "preset", "model_config", "step", "model")
 class Checkpoint:
     path: Path
     payload: dict[str, Any]
+    skipped: list[str] = field(default_factory=list)  # newer files of its folder that did not load, and why
+
+    def has_ema(self) -> bool:
+        return self.payload.get("ema") is not None
+
+    def source(self, *, ema: bool = True) -> dict[str, Any]:
+        """What a report records of the weights it scored: file, preset, step, EMA or raw."""
+        return {"path": str(self.path), "preset": self.preset, "step": self.step,
+                "weights": "ema" if ema and self.has_ema() else "raw"}
+
+    def skipped_note(self) -> str | None:
+        """One line saying which newer checkpoints were skipped and which one is used instead (None: none)."""
+        if not self.skipped:
+            return None
+        return f"skipped {'; '.join(self.skipped)}: using {self.path.name} (step {self.step}) instead"
 
     @property
     def step(self) -> int:
@@ -119,12 +133,19 @@ def list_checkpoints(folder: str | os.PathLike) -> list[tuple[int, Path]]:
 
 
 def newest_valid_checkpoint(folder: str | os.PathLike, *, map_location: str | torch.device = "cpu") -> Checkpoint | None:
-    """The newest checkpoint in `folder` that loads; corrupt ones are skipped with a warning."""
+    """The newest checkpoint in `folder` that loads; newer torn or corrupt ones are listed in its `skipped` (the
+    caller says so in one line: `Checkpoint.skipped_note`)."""
+    skipped: list[str] = []
     for _, path in reversed(list_checkpoints(folder)):
         try:
-            return load_checkpoint(path, map_location=map_location)
+            ckpt = load_checkpoint(path, map_location=map_location)
         except UserError as exc:
-            warnings.warn(f"skipping {path.name}: {exc}", stacklevel=2)
+            reason = str(exc)
+            prefix = f"{path}: "
+            skipped.append(f"{path.name} ({reason[len(prefix):] if reason.startswith(prefix) else reason})")
+            continue
+        ckpt.skipped = skipped
+        return ckpt
     return None
 
 
@@ -135,7 +156,9 @@ def resolve_checkpoint(path: str | os.PathLike, *, map_location: str | torch.dev
         folder = path / "checkpoints" if (path / "checkpoints").is_dir() else path
         ckpt = newest_valid_checkpoint(folder, map_location=map_location)
         if ckpt is None:
-            raise UserError(f"{path}: no valid checkpoint (step_*.pt) in {folder}")
+            found = len(list_checkpoints(folder))
+            raise UserError(f"{path}: no valid checkpoint (step_*.pt) in {folder}"
+                            + (f" ({found} file(s) there, none loads)" if found else ""))
         return ckpt
     return load_checkpoint(path, map_location=map_location)
 

@@ -12,13 +12,30 @@ from polarbevdet.engine.setup import check_pretrained
 from polarbevdet.errors import UserError
 
 
-def resolve_infos(infos: Path, split: str) -> Path:
-    """`--infos DIR --split S` -> DIR/infos_S.npz (or the file itself)."""
+def info_file_split(path: Path) -> str | None:
+    """The split an info file holds: prepare-data's meta, else its name (infos_<split>.npz)."""
+    from polarbevdet.data.infos import load_infos
+
+    split = load_infos(path).meta.get("split")
+    if split:
+        return str(split)
+    name = Path(path).name
+    return name[len("infos_"):-len(".npz")] if name.startswith("infos_") and name.endswith(".npz") else None
+
+
+def resolve_infos(infos: Path, split: str | None) -> Path:
+    """`--infos DIR [--split S]` -> DIR/infos_S.npz (S defaults to train), or `--infos FILE`, whose split must be
+    `--split` when that is given (never ignored)."""
     from polarbevdet.data.infos import info_path
 
     infos = Path(infos)
     if infos.is_file():
+        held = info_file_split(infos) if split is not None else None
+        if held is not None and held != split:
+            raise UserError(f"--infos {infos}: holds split '{held}', not --split {split}; pass the folder with "
+                            f"--split {split}, or drop --split")
         return infos
+    split = split or "train"
     if not infos.exists():
         raise UserError(f"--infos {infos}: not found (run `polarbev prepare-data --out {infos}` first)")
     path = info_path(infos, split)
@@ -37,10 +54,11 @@ def _explicit_none(overrides: Sequence[str]) -> bool:
     return False
 
 
-def build_train_request(*, preset: str | None, overrides: Sequence[str], recipe: str | None, infos: Path,
-                        dataroot: Path | None, split: str, run_dir: Path, epochs: int | None, max_steps: int | None,
-                        max_minutes: float | None, batch_size: int | None, workers: int | None,
-                        device: str | None, resume: bool, command: list[str]) -> TrainRequest:
+def build_train_request(*, preset: str | None, overrides: Sequence[str], recipe: str | None, infos: Path | None,
+                        dataroot: Path | None, split: str | None, run_dir: Path, epochs: int | None,
+                        max_steps: int | None, max_minutes: float | None, batch_size: int | None, workers: int | None,
+                        device: str | None, resume: bool, command: list[str],
+                        init_from: Path | None = None) -> TrainRequest:
     from polarbevdet.data.dataroot import default_dataroot
     from polarbevdet.engine.distributed import resolve_device
     from polarbevdet.model.config import apply_overrides, get_preset
@@ -58,6 +76,20 @@ def build_train_request(*, preset: str | None, overrides: Sequence[str], recipe:
     if max_minutes is not None and not max_minutes > 0:
         raise UserError(f"--max-minutes {max_minutes}: expected a positive number of minutes")
     resolve_device(device)
+    if init_from is not None:
+        if resume:
+            raise UserError("--init-from starts a new run from other weights; --resume continues a run (its config.json "
+                            "names the weights it started from): give one of them")
+        from polarbevdet.engine.checkpoint import resolve_checkpoint
+
+        resolve_checkpoint(init_from)  # a missing or torn checkpoint: one line before anything else
+    stored = run.read_config() if resume else None
+    if infos is None:
+        if stored is None or not stored.get("data", {}).get("infos"):
+            raise UserError("--infos: give prepare-data's folder (or one infos_<split>.npz file) to train on")
+        infos = Path(stored["data"]["infos"])  # --resume: the run's own info file
+    if split is None and stored is not None and stored.get("data", {}).get("split"):
+        split = str(stored["data"]["split"])  # --resume --infos DIR: the run's split
     model_over, train_over = split_overrides(overrides)
     model_cfg = None
     if preset is not None:
@@ -74,14 +106,22 @@ def build_train_request(*, preset: str | None, overrides: Sequence[str], recipe:
     else:
         base = get_recipe(recipe or default_recipe(preset or _stored_preset(run)))
     extra = list(train_over)
-    for key, value in (("epochs", epochs), ("batch_size", batch_size), ("workers", workers)):
+    for key, value in (("epochs", epochs), ("batch_size", batch_size), ("workers", workers),
+                       ("max_steps", max_steps)):
         if value is not None:
             extra.append(f"{key}={value}")
+    if epochs is not None and max_steps is None:  # --epochs N sets the length in epochs (a stored max_steps goes)
+        extra.append("max_steps=none")
     train_cfg = apply_train_overrides(base, extra)
-    root = Path(dataroot) if dataroot is not None else default_dataroot()
+    if dataroot is not None:
+        root = Path(dataroot)
+    elif stored is not None and stored.get("data", {}).get("dataroot"):
+        root = Path(stored["data"]["dataroot"])  # --resume: the run's own dataroot
+    else:
+        root = default_dataroot()
     return TrainRequest(preset=preset, model_cfg=model_cfg, train_cfg=train_cfg, infos=resolve_infos(infos, split),
-                        dataroot=root, run_dir=run.path, max_steps=max_steps, max_minutes=max_minutes,
-                        device=device, resume=resume, command=command)
+                        dataroot=root, run_dir=run.path, max_minutes=max_minutes, device=device, resume=resume,
+                        command=command, init_from=Path(init_from) if init_from is not None else None)
 
 
 def _stored_preset(run: RunDir) -> str:

@@ -42,6 +42,9 @@ class OptimConfig:
     grad_clip: float = 5.0  # max global gradient norm; 0 = no clipping
     schedule: Schedule = "constant"  # authors: constant (lr_config=None)
     warmup_steps: int = 0  # linear warm-up from 0
+    # a short run's warm-up is capped at this fraction of its steps (a 30-step run of a 100-step warm-up recipe
+    # would otherwise never reach its peak nor decay); runs of warmup_steps / fraction steps or more are unchanged
+    warmup_max_fraction: float = 0.25
     decay_fraction: float = 0.2  # linear_tail: linear decay to min_lr_ratio over the last fraction of steps
     min_lr_ratio: float = 0.0
 
@@ -57,6 +60,9 @@ class EMAConfig:
 class TrainConfig:
     recipe: str = "custom"
     epochs: int = 24
+    # the run's length in optimiser steps; None = epochs x batches per epoch / accumulate. Set by --max-steps and
+    # stored with the run, so that --resume keeps it unless it is changed on purpose
+    max_steps: int | None = None
     batch_size: int = 8  # samples per process and micro-step
     accumulate: int = 1  # micro-steps per optimiser step (gradient accumulation)
     seed: int = 0  # model init, data order and augmentation
@@ -128,6 +134,8 @@ def validate_train_config(cfg: TrainConfig) -> TrainConfig:
             raise UserError(f"train.{name}={value}: expected a {'non-negative' if zero_ok else 'positive'} value")
 
     positive("epochs", cfg.epochs)
+    if cfg.max_steps is not None:
+        positive("max_steps", cfg.max_steps)
     positive("batch_size", cfg.batch_size)
     positive("accumulate", cfg.accumulate)
     positive("log_every", cfg.log_every)
@@ -154,6 +162,8 @@ def validate_train_config(cfg: TrainConfig) -> TrainConfig:
     positive("optim.weight_decay", o.weight_decay, zero_ok=True)
     positive("optim.grad_clip", o.grad_clip, zero_ok=True)
     positive("optim.warmup_steps", o.warmup_steps, zero_ok=True)
+    if not 0.0 < o.warmup_max_fraction <= 1.0:
+        raise UserError(f"train.optim.warmup_max_fraction={o.warmup_max_fraction}: expected a number in (0, 1]")
     positive("optim.eps", o.eps)
     if not all(0.0 <= b < 1.0 for b in o.betas):
         raise UserError(f"train.optim.betas={o.betas}: expected two numbers in [0, 1)")
@@ -198,6 +208,28 @@ def train_config_to_json(cfg: TrainConfig) -> str:
 def total_batch(cfg: TrainConfig, world_size: int) -> int:
     """Samples per optimiser step over all processes."""
     return cfg.batch_size * cfg.accumulate * world_size
+
+
+def total_steps(cfg: TrainConfig, batches_per_epoch: int) -> int:
+    """The run's length in optimiser steps: `max_steps` when set (N means N, whatever the epochs), else the
+    epochs' micro-batches over the accumulation."""
+    if cfg.max_steps is not None:
+        return int(cfg.max_steps)
+    return cfg.epochs * int(batches_per_epoch) // cfg.accumulate
+
+
+def sampler_epochs(cfg: TrainConfig, batches_per_epoch: int) -> int:
+    """Epochs the batch sampler must span so that `total_steps` never runs out of batches (each epoch's order
+    depends only on the seed and the epoch, so spanning more epochs changes no earlier batch)."""
+    micro = total_steps(cfg, batches_per_epoch) * cfg.accumulate
+    return max(cfg.epochs if cfg.max_steps is None else 1, -(-micro // max(1, int(batches_per_epoch))))
+
+
+def run_length_text(cfg: TrainConfig, steps: int) -> str:
+    """How the run's length was given, for messages: '30 steps (--max-steps)' or '24 epochs = 528 steps'."""
+    if cfg.max_steps is not None:
+        return f"{steps} steps (--max-steps)"
+    return f"{cfg.epochs} epoch(s) = {steps} steps"
 
 
 def learning_rate(cfg: TrainConfig, world_size: int) -> float:

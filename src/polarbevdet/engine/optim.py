@@ -6,7 +6,9 @@ on the parameter groups before every optimiser step, so a resumed run needs no s
 - `constant`: the peak lr throughout (authors);
 - `cosine`: half-cosine from the peak to `min_lr_ratio · peak` over the whole run;
 - `linear_tail`: the peak, then a linear decay to `min_lr_ratio · peak` over the last `decay_fraction`;
-all after an optional linear warm-up over `warmup_steps` (from peak / warmup_steps to the peak).
+all after an optional linear warm-up over `warmup_steps` (from peak / warmup_steps to the peak), capped at
+`warmup_max_fraction` of the run's steps (`effective_warmup`), so that a short run still reaches its peak and
+its tail.
 """
 
 from __future__ import annotations
@@ -24,16 +26,22 @@ def build_optimizer(model: nn.Module, cfg: OptimConfig, *, lr: float) -> torch.o
     return torch.optim.AdamW(params, lr=lr, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay)
 
 
+def effective_warmup(cfg: OptimConfig, total_steps: int) -> int:
+    """Warm-up steps of a run of `total_steps`: `warmup_steps`, at most `warmup_max_fraction` of the run."""
+    return min(int(cfg.warmup_steps), int(cfg.warmup_max_fraction * max(1, int(total_steps))))
+
+
 def lr_at(step: int, *, total_steps: int, peak: float, cfg: OptimConfig) -> float:
     """Learning rate of optimiser step `step` (0-based) of a run of `total_steps` steps."""
     total = max(1, int(total_steps))
-    if cfg.warmup_steps and step < cfg.warmup_steps:
-        return peak * (step + 1) / cfg.warmup_steps
+    warmup = effective_warmup(cfg, total)
+    if warmup and step < warmup:
+        return peak * (step + 1) / warmup
     floor = cfg.min_lr_ratio * peak
     if cfg.schedule == "constant":
         return peak
     if cfg.schedule == "cosine":
-        start = min(cfg.warmup_steps, total - 1)
+        start = min(warmup, total - 1)
         t = (step - start) / max(1, total - 1 - start)
         return floor + 0.5 * (peak - floor) * (1.0 + math.cos(math.pi * min(1.0, max(0.0, t))))
     # linear_tail

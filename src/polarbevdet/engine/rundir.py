@@ -6,9 +6,12 @@
     run_dir/checkpoints/step_<N>.pt   atomic checkpoints, the newest `keep_checkpoints` kept
     run_dir/summary.json         written when the run ends (steps, time, why it stopped, final checkpoint)
 
-A new run needs a run directory that does not exist or is empty; `--resume` needs one with a config.json
-and at least one valid checkpoint (or none yet: then it starts from step 0 with the stored config). A path
-that is a file, or under a file, is a one-line error before anything else happens.
+A new run needs a run directory that does not exist, is empty, or holds a run that never reached step 1 (only
+config.json and an empty checkpoints/: a start that was killed before its first step is not a run, and a fresh
+start replaces it). `--resume` needs one with a config.json; without a checkpoint yet it starts from step 0
+with the stored config and says so. A path that is a file, or under a file, is a one-line error before anything
+else happens. Nothing is written before every input has been checked and the model built; a session that
+created the run directory and fails before its first step removes it again (`remove_unstarted`).
 """
 
 from __future__ import annotations
@@ -61,9 +64,34 @@ class RunDir:
 
     # --------------------------------------------------------------------------------------- checks
     def check_new(self) -> None:
-        if self.path.is_dir() and any(self.path.iterdir()):
+        if self.path.is_dir() and any(self.path.iterdir()) and not self.never_started():
             raise UserError(f"--run-dir {self.path}: exists and is not empty; pass --resume to continue that "
                             "run, or choose a new folder")
+
+    def never_started(self) -> bool:
+        """A run folder of polarbev train whose run never finished a logged step or a checkpoint."""
+        names = {p.name for p in self.path.iterdir()} if self.path.is_dir() else set()
+        if "config.json" not in names or not names <= {"config.json", "checkpoints", "metrics.jsonl"}:
+            return False
+        if self.checkpoints.is_dir() and any(self.checkpoints.iterdir()):
+            return False
+        return not self.read_metrics()
+
+    def remove_unstarted(self, *, existed_before: bool) -> None:
+        """Undo `create` + `write_config` of a session that failed before its first step (nothing else is there)."""
+        import shutil
+
+        for name in ("checkpoints", "config.json", "metrics.jsonl", "curves.png", "summary.json"):
+            p = self.path / name
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            elif p.exists():
+                p.unlink(missing_ok=True)
+        if not existed_before:
+            try:
+                self.path.rmdir()
+            except OSError:  # something else appeared there: leave it
+                pass
 
     def check_resumable(self) -> None:
         if not self.config_path.is_file():
@@ -78,6 +106,14 @@ class RunDir:
     # ---------------------------------------------------------------------------------------- files
     def write_config(self, doc: dict[str, Any]) -> None:
         write_text_atomic(self.config_path, json.dumps(doc, indent=2) + "\n")
+
+    def record_session(self, doc: dict[str, Any], session: dict[str, Any]) -> dict[str, Any]:
+        """config.json with one more entry in its "sessions" list (a resume: when, from which step, what changed,
+        the command) and, where a resume changed them on purpose, the new train config and data."""
+        doc = dict(doc)
+        doc["sessions"] = [*doc.get("sessions", []), session]
+        self.write_config(doc)
+        return doc
 
     def read_config(self) -> dict[str, Any]:
         from polarbevdet.utils.strict_json import load

@@ -4,6 +4,7 @@ mixed precision, and the comparison of stored and requested configs."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -12,7 +13,7 @@ import torch
 
 from polarbevdet.data.dataset import DetectionDataset, collate
 from polarbevdet.data.samplers import ShuffledBatchSampler
-from polarbevdet.engine.config import TrainConfig
+from polarbevdet.engine.config import TrainConfig, sampler_epochs
 from polarbevdet.engine.distributed import DistContext
 from polarbevdet.errors import UserError
 
@@ -23,6 +24,8 @@ class TrainData:
     train_cfg: TrainConfig
     ctx: DistContext
     temporal: bool
+    infos_name: str = "the info file"  # for messages
+    records: Any = None  # the InfoSet the dataset was built from (its meta names the split)
 
     def __post_init__(self) -> None:
         cfg = self.train_cfg
@@ -30,23 +33,39 @@ class TrainData:
             raise UserError(f"train.stream_groups={cfg.stream_groups} with train.accumulate={cfg.accumulate}: a "
                             "temporal model's interleaved stream groups need accumulate=1 (one group per step)")
 
+    def check_batches(self) -> None:
+        """One-line errors, before anything is written, when the samples give no training batch."""
+        cfg = self.train_cfg
+        n, per_step = len(self.dataset), cfg.batch_size * self.ctx.world_size
+        if not self.temporal and n < per_step:  # (a temporal sampler fills its slots by streaming sequences)
+            biggest = max(1, n // self.ctx.world_size)
+            raise UserError(f"--batch-size {cfg.batch_size}: the {n} sample(s) of {self.infos_name} are fewer than one "
+                            f"step of {self.ctx.world_size} process(es) x {cfg.batch_size}; pass --batch-size "
+                            f"{biggest} or less, or more samples")
+        try:
+            self.batches_per_epoch  # noqa: B018 - builds the sampler once: its refusals come before any write
+        except ValueError as exc:
+            raise UserError(f"{self.infos_name}: no training batches ({exc})") from None
+
     @property
     def stream_groups(self) -> int:
         """Temporal memories the loop keeps (one per interleaved stream group; 1 for single-frame models)."""
         return self.train_cfg.stream_groups if self.temporal else 1
 
     def batch_sampler(self, *, start_micro: int = 0):
-        """This rank's batches from micro-batch `start_micro` (its position in the whole run) on."""
+        """This rank's batches from micro-batch `start_micro` (its position in the whole run) on, for as many
+        epochs as the run's length needs (`engine.config.sampler_epochs`)."""
         start_epoch, in_epoch = divmod(int(start_micro), self.batches_per_epoch)
         start_batch, skip = divmod(in_epoch, self.stream_groups)
-        return self._sampler(start_epoch=start_epoch, start_batch=start_batch, skip=skip)
+        epochs = max(start_epoch + 1, sampler_epochs(self.train_cfg, self.batches_per_epoch))
+        return self._sampler(epochs=epochs, start_epoch=start_epoch, start_batch=start_batch, skip=skip)
 
-    @property
+    @functools.cached_property
     def batches_per_epoch(self) -> int:
-        return self._sampler().batches_per_epoch
+        return self._sampler(epochs=1).batches_per_epoch
 
-    def _sampler(self, *, start_epoch: int = 0, start_batch: int = 0, skip: int = 0):
-        common = dict(seed=self.train_cfg.seed, epochs=self.train_cfg.epochs, start_epoch=start_epoch,
+    def _sampler(self, *, epochs: int, start_epoch: int = 0, start_batch: int = 0, skip: int = 0):
+        common = dict(seed=self.train_cfg.seed, epochs=epochs, start_epoch=start_epoch,
                       start_batch=start_batch, rank=self.ctx.rank, world_size=self.ctx.world_size)
         if self.temporal:
             from polarbevdet.data.sequence_sampler import training_batches
@@ -57,9 +76,11 @@ class TrainData:
         return ShuffledBatchSampler(num_samples=len(self.dataset), batch_size=self.train_cfg.batch_size, **common)
 
     def loader(self, *, start_micro: int, workers: int, prefetch_factor: int, seed: int):
+        from polarbevdet.utils.signals import ignore_stop_signals
+
         kwargs: dict[str, Any] = {}
-        if workers > 0:
-            kwargs.update(prefetch_factor=prefetch_factor, persistent_workers=False)
+        if workers > 0:  # workers leave SIGINT / SIGTERM to the main process (utils.signals)
+            kwargs.update(prefetch_factor=prefetch_factor, persistent_workers=False, worker_init_fn=ignore_stop_signals)
         return torch.utils.data.DataLoader(
             self.dataset, batch_sampler=self.batch_sampler(start_micro=start_micro), collate_fn=collate,
             num_workers=workers, pin_memory=self.ctx.device.type == "cuda",
@@ -82,15 +103,20 @@ def build_train_data(*, model_cfg, train_cfg: TrainConfig, infos: Path, dataroot
         raise UserError(f"--dataroot {dataroot}: not a folder")
     dataset = DetectionDataset(records, dataroot=dataroot, cfg=model_cfg, train=True, seed=train_cfg.seed,
                                cache_mib=train_cfg.data_cache_mib)
-    return TrainData(dataset=dataset, train_cfg=train_cfg, ctx=ctx, temporal=is_temporal_config(model_cfg))
+    data = TrainData(dataset=dataset, train_cfg=train_cfg, ctx=ctx, temporal=is_temporal_config(model_cfg),
+                     infos_name=Path(infos).name, records=records)
+    data.check_batches()
+    return data
 
 
-def build_train_model(model_cfg, *, preset: str, train_cfg: TrainConfig, ctx: DistContext, resume: bool):
-    """The model on its device, initialised from `train_cfg.seed` (identical on every rank)."""
+def build_train_model(model_cfg, *, preset: str, train_cfg: TrainConfig, ctx: DistContext, weights_given: bool):
+    """The model on its device, initialised from `train_cfg.seed` (identical on every rank). `weights_given`: a
+    checkpoint to resume or `--init-from` will overwrite every weight, so the ImageNet file is not read; a
+    `--resume` without a checkpoint yet loads it as a fresh start does."""
     from polarbevdet.model.detector import build_model
 
     cfg = model_cfg
-    if resume and cfg.image_encoder.pretrained is not None:  # the checkpoint holds the weights
+    if weights_given and cfg.image_encoder.pretrained is not None:  # the checkpoint holds the weights
         cfg = dataclasses.replace(cfg, image_encoder=dataclasses.replace(cfg.image_encoder, pretrained=None))
     torch.manual_seed(train_cfg.seed)
     model = build_model(cfg).to(ctx.device)

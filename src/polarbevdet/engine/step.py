@@ -29,6 +29,23 @@ class TrainingDiverged(RuntimeError):
     exit_code = 3
 
 
+class TrainingInterrupted(KeyboardInterrupt):
+    """A run stopped by SIGINT / SIGTERM after checkpointing the step it was in (a KeyboardInterrupt, so every
+    caller that cleans up after Ctrl-C cleans up after this too)."""
+
+    def __init__(self, *, signal_name: str, step: int, checkpoint: Any) -> None:
+        super().__init__(signal_name)
+        self.signal_name = signal_name
+        self.step = step
+        self.checkpoint = checkpoint
+
+    @property
+    def exit_code(self) -> int:
+        from polarbevdet.utils.signals import EXIT_CODES
+
+        return EXIT_CODES.get(self.signal_name, 130)
+
+
 @dataclass
 class StepResult:
     losses: dict[str, float]  # mean over micro-batches of each weighted term

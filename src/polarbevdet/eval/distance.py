@@ -21,8 +21,12 @@ from polarbevdet.eval.metrics import calc_ap
 def parse_distance_bins(text: str | Sequence[float]) -> list[float]:
     """'0,10,20,30,40,50' -> edges; strictly increasing, >= 0 ('inf' allowed as the last edge)."""
     if isinstance(text, str):
+        items = text.split(",")
+        if any(not x.strip() for x in items):  # "0,,10", "0,10,": an empty edge is a typo, not nothing
+            raise UserError(f"--distance-bins {text!r}: an empty edge between commas; expected comma-separated metres "
+                            "such as 0,10,20,30,40,50")
         try:
-            edges = [float(x) for x in text.split(",") if x.strip()]
+            edges = [float(x) for x in items]
         except ValueError:
             raise UserError(f"--distance-bins {text!r}: expected comma-separated metres such as 0,10,20,30,40,50") from None
     else:

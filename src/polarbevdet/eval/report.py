@@ -86,6 +86,9 @@ def print_report(result, *, console=None) -> None:
         head.add_row(TP_METRIC_LABELS[m], f"{s['tp_errors'][m]:.4f}")
     head.add_row("NDS", f"{s['nd_score']:.4f}", style="bold")
     head.add_row("Eval time", f"{s['eval_time']:.1f}s")
+    source = (s.get("meta") or {}).get("checkpoint")
+    if isinstance(source, dict):  # eval --checkpoint: which file, step and weights were scored
+        head.add_row("Checkpoint", f"{source.get('path')} (step {source.get('step')}, {source.get('weights')} weights)")
     console.print(head)
     table = Table(title="Per-class results", title_justify="left")
     for col in ("Object Class", "AP", "ATE", "ASE", "AOE", "AVE", "AAE", "GT", "Pred"):

@@ -58,6 +58,22 @@ class Predictions:
     warnings: list[str] = field(default_factory=list)
 
 
+_BINARY_SIGNATURES = ((b"PK\x03\x04", "a PyTorch checkpoint or another zip file; a polarbev checkpoint is scored with "
+                                      "--checkpoint"),
+                      (b"\x80", "a pickle (an mmcv / PyTorch checkpoint); polarbev checkpoints are scored with "
+                               "--checkpoint, the authors' .pth files after polarbev convert-official"),
+                      (b"\x93NUMPY", "a numpy array file"))
+
+
+def check_results_file_kind(path: str | os.PathLike, *, option: str = "--results") -> None:
+    """A one-line error when `path` is plainly not a JSON text (a checkpoint, a pickle, an npz/npy file)."""
+    with open(path, "rb") as f:
+        head = f.read(8)
+    for signature, what in _BINARY_SIGNATURES:
+        if head.startswith(signature):
+            raise UserError(f"{option} {path}: not a results JSON file (looks like {what})")
+
+
 def parse_results_json(path: str | os.PathLike) -> Any:
     """The parsed document of a results file, read strictly (repeated keys, nesting); values not validated."""
     return strict_json.load(path, what="results file")
@@ -91,12 +107,13 @@ def load_results(
     predefined: bool,
     max_boxes_per_sample: int = 500,
     split_name: str = "",
+    scope: str | None = None,
 ) -> Predictions:
     """Validate `path` against the evaluated samples and return its boxes in the devkit's tie order.
 
     `split_tokens`: the evaluated samples (sample-table order). `known_tokens`: every sample token of the
     dataset. `predefined`: the devkit's predefined-split path (boxes follow the file's key order; otherwise
-    the sample-table order).
+    the sample-table order). `scope`: what messages call the evaluated samples (default "split 'NAME'").
     """
     path = str(path)
     source = f"results file {path}"
@@ -118,7 +135,7 @@ def load_results(
     unknown = [t for t in results if t not in known_tokens]
     violations += [f"{source}: sample {t!r} is not in the sample table of the dataset" for t in unknown]
     missing = [t for t in split_tokens if t not in results]
-    label = f"split {split_name!r}" if split_name else "the split"
+    label = scope or (f"split {split_name!r}" if split_name else "the split")
     violations += [f"{source}: sample {t} of {label} has no entry in 'results' "
                    "(give it an empty list if there are no detections)" for t in missing]
     if violations:

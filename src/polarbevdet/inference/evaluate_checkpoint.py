@@ -72,5 +72,7 @@ def evaluate_checkpoint(
     if not format_only:
         result = evaluate_results(out_path, dataroot=dataroot, version=version, split=split, split_file=split_file,
                                   cfg=detection_cfg, distance_bins=distance_bins)
+        # which weights were scored: metrics_summary.json's meta and the printed table say it
+        result.summary.setdefault("meta", {})["checkpoint"] = ckpt.source(ema=use_ema)
     return CheckpointEval(prediction=pred, result=result, checkpoint_path=ckpt.path, preset=ckpt.preset,
                           step=ckpt.step, revolve_step=revolve_step, revolve_mode=revolve_mode, model_config=cfg)

@@ -81,11 +81,9 @@ def load_model_for_inference(checkpoint: "str | os.PathLike | Checkpoint", *, de
     cfg = ckpt.model_config()
     build_cfg = dataclasses.replace(cfg, image_encoder=dataclasses.replace(cfg.image_encoder, pretrained=None))
     model = build_model(build_cfg)
-    try:
-        model.load_state_dict(ckpt.weights(ema=use_ema), strict=True)
-    except RuntimeError as exc:
-        raise UserError(f"{ckpt.path}: weights do not fit preset {ckpt.preset} "
-                        f"({str(exc).splitlines()[0][:200]})") from None
+    from polarbevdet.model.weights import load_weights
+
+    load_weights(model, ckpt.weights(ema=use_ema), source=f"{ckpt.path} (preset {ckpt.preset})")
     return model.to(device).eval(), cfg, ckpt
 
 

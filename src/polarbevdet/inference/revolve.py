@@ -56,11 +56,11 @@ import torch
 
 from polarbevdet.data.batch import Batch, CameraGeometry
 from polarbevdet.data.classes import CAMERA_CHANNELS
+from polarbevdet.inference.revolve_options import REVOLVE_MODES  # noqa: F401 - re-exported for its callers
 from polarbevdet.model.heads.decode import Detections
 
 CLOCKWISE_RING: tuple[str, ...] = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT",
                                    "CAM_FRONT_LEFT")
-REVOLVE_MODES: tuple[str, ...] = ("rig", "slots")
 
 
 def revolve_permutation(k: int = 1) -> list[int]:
@@ -164,3 +164,4 @@ def slot_yaw_differences(ego_T_cams: np.ndarray, k: int = 1) -> dict[str, float]
         d = yaw(ego_T_cams[j]) - yaw(ego_T_cams[perm[j]])
         out[name] = math.degrees((d + math.pi) % (2 * math.pi) - math.pi)
     return out
+

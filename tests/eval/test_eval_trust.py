@@ -1,0 +1,110 @@
+"""`polarbev eval` says what it scored and refuses what it would silently mis-read (issue 26, rows 10, 11, 12, 14):
+a torn newest checkpoint is one warning line and the scored checkpoint is recorded; --revolve-step 0 and a bare
+--revolve-step are refused as revolve-test refuses them; a checkpoint given as --results is named as such; an
+empty distance edge is refused."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+import torch
+
+from conftest import DATA_SAMPLES, FAST_TRAIN_SET
+
+
+@pytest.fixture(scope="module")
+def trained(data_samples_infos, tmp_path_factory):
+    from polarbevdet_cli.main import main
+
+    n = torch.get_num_threads()
+    run = tmp_path_factory.mktemp("trust") / "run"
+    sets = [a for item in FAST_TRAIN_SET for a in ("--set", item)]
+    assert main(["train", "--preset", "tiny-polar", "--infos", str(data_samples_infos), "--dataroot",
+                 str(DATA_SAMPLES), "--run-dir", str(run), "--max-steps", "4", "--batch-size", "2", *sets]) == 0
+    torch.set_num_threads(n)
+    return run
+
+
+def _eval(capsys, *args):
+    from polarbevdet_cli.main import main
+
+    n = torch.get_num_threads()
+    code = main(["eval", *args])
+    torch.set_num_threads(n)
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err.strip().splitlines()
+
+
+def test_a_torn_newest_checkpoint_is_one_warning_and_the_scored_one_is_recorded(trained, data_samples_infos, tmp_path,
+                                                                                capsys):
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    newest = run / "checkpoints" / "step_0000004.pt"
+    newest.write_bytes(newest.read_bytes()[:1000])  # torn by a full disk or a copy that stopped
+    out = tmp_path / "ev"
+    code, stdout, err = _eval(capsys, "--checkpoint", str(run), "--infos", str(data_samples_infos), "--split",
+                              "synth_val", "--out", str(out), "--no-ema")
+    assert code == 0, err
+    assert len(err) == 1 and err[0].startswith(f"warning: --checkpoint {run}: skipped step_0000004.pt (") and \
+        "using step_0000002.pt (step 2)" in err[0], err
+    meta = json.loads((out / "metrics_summary.json").read_text())["meta"]
+    assert meta["checkpoint"] == {"path": str(run / "checkpoints" / "step_0000002.pt"), "preset": "tiny-polar",
+                                  "step": 2, "weights": "raw"}
+    flat = " ".join(stdout.split())
+    assert "Checkpoint" in flat and "raw weights)" in flat and "tiny-polar step 2, raw weights" in flat, stdout
+
+
+@pytest.mark.parametrize("args, expect", [
+    (["--revolve", "--revolve-step", "0"], "--revolve-step 0: expected a number of camera slots >= 1"),
+    (["--revolve-step", "2"], "--revolve-step needs --revolve"),
+    (["--revolve-mode", "slots"], "--revolve-mode needs --revolve"),
+    (["--revolve", "--revolve-mode", "twist"], "--revolve-mode twist: expected one of rig, slots"),
+])
+def test_revolve_options_follow_the_rule_of_revolve_test(trained, data_samples_infos, tmp_path, capsys, args, expect):
+    out = tmp_path / "ev"
+    code, _, err = _eval(capsys, "--checkpoint", str(trained), "--infos", str(data_samples_infos), "--split",
+                         "synth_val", "--out", str(out), "--format-only", *args)
+    assert code == 2 and err == [f"error: {expect}"] or (code == 2 and len(err) == 1 and expect in err[0]), err
+    assert not out.exists()
+
+
+def test_revolve_mode_slots_runs_and_differs_from_rig(trained, data_samples_infos, tmp_path, capsys):
+    common = ["--checkpoint", str(trained), "--infos", str(data_samples_infos), "--split", "synth_val",
+              "--format-only", "--revolve"]
+    assert _eval(capsys, *common, "--out", str(tmp_path / "rig"))[0] == 0
+    code, stdout, err = _eval(capsys, *common, "--revolve-mode", "slots", "--out", str(tmp_path / "slots"))
+    assert code == 0 and "mode slots" in stdout, err
+    assert (tmp_path / "rig" / "results_nusc.json").read_text() != (tmp_path / "slots" / "results_nusc.json").read_text()
+
+
+def test_a_checkpoint_given_as_results_is_named(trained, tmp_path, capsys):
+    code, _, err = _eval(capsys, "--results", str(trained / "checkpoints" / "step_0000004.pt"), "--split", "synth_val",
+                         "--out", str(tmp_path / "ev"))
+    assert code == 2 and len(err) == 1 and "not a results JSON file (looks like a PyTorch checkpoint" in err[0], err
+    assert "--checkpoint" in err[0] and "bda_rot_deg" not in err[0]
+
+
+@pytest.mark.parametrize("text", ["0,,10", "0,10,", ",0,10", "0, ,10"])
+def test_an_empty_distance_edge_is_refused(text):
+    from polarbevdet.analysis.bins import parse_bins
+    from polarbevdet.errors import UserError
+    from polarbevdet.eval.distance import parse_distance_bins
+
+    with pytest.raises(UserError, match="empty edge"):
+        parse_distance_bins(text)
+    with pytest.raises(UserError, match=r"--bins .*empty edge"):
+        parse_bins(text)
+    assert parse_distance_bins("0, 10 ,20") == [0.0, 10.0, 20.0]  # spaces around an edge are fine
+
+
+def test_an_empty_bins_edge_is_one_line_in_the_commands(capsys):
+    from polarbevdet_cli.main import main
+
+    for args in (["grid-density", "--bins", "0,,10", "--out", "/tmp/never-written-gd"],
+                 ["eval", "--results", str(DATA_SAMPLES / "README.md"), "--split", "synth_val", "--distance-bins",
+                  "0,,10", "--out", "/tmp/never-written-ev"]):
+        code = main(args)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and "empty edge" in err[0], (args, err)
