@@ -49,16 +49,13 @@ def register(app: typer.Typer) -> None:
         from polarbevdet.analysis.sources import SplitRun, plan_sources
         from polarbevdet.data.dataroot import resolve_dataroot
         from polarbevdet.errors import UserError
-        from polarbevdet.inference.revolve import REVOLVE_MODES
+        from polarbevdet.inference.revolve_options import check_revolve_options
         from polarbevdet.utils.outdir import OutputFolder
         from polarbevdet_cli.common import input_file
 
         if not checkpoint:
             raise UserError("--checkpoint: give at least one checkpoint as NAME=C (e.g. --checkpoint polar=runs/p)")
-        if revolve_step < 1:
-            raise UserError(f"--revolve-step {revolve_step}: expected a number of camera slots >= 1")
-        if revolve_mode not in REVOLVE_MODES:
-            raise UserError(f"--revolve-mode {revolve_mode}: expected one of {', '.join(REVOLVE_MODES)}")
+        check_revolve_options(revolve=True, step=revolve_step, mode=revolve_mode)  # the rule eval --revolve uses
         if batch_size <= 0:
             raise UserError(f"--batch-size {batch_size}: expected a positive integer")
         sf = input_file(split_file, option="--split-file", what="split file") if split_file is not None else None
