@@ -199,11 +199,15 @@ def test_align_corners_needs_zero_padding_at_the_seam():
     apply_overrides(get_preset("tiny-cartesian"), ["bev_encoder.fpn_align_corners=true"])  # Cartesian: fine
 
 
-@pytest.mark.parametrize("name,kind,shape", [("paper-r101-polar", "polar", (96, 384)),
-                                             ("paper-r101-cartesian", "cartesian", (192, 192))])
-def test_r101_presets_validate(name, kind, shape):
+@pytest.mark.parametrize("name,kind,shape,history", [
+    ("paper-r101-polar", "polar", (96, 384), 16), ("paper-r101-cartesian", "cartesian", (192, 192), 16),
+    ("paper-r101-polar-single-frame", "polar", (96, 384), 0),
+    ("paper-r101-cartesian-single-frame", "cartesian", (192, 192), 0)])
+def test_r101_presets_validate(name, kind, shape, history):
     cfg = get_preset(name)
     assert cfg.image_encoder.arch == "resnet101" and cfg.data.image_size == (512, 1408)
+    assert cfg.temporal.history_frames == history and cfg.stereo.enabled == (history > 0)  # the paper's R101 model is
+    # the full temporal + stereo one; the single-frame ablation says so in its name
     assert cfg.feature_size == (32, 88) and cfg.depth.dcn
     grid = cfg.grid.build()
     assert grid.kind == kind and grid.shape == shape
@@ -213,7 +217,7 @@ def test_r101_presets_validate(name, kind, shape):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["paper-r101-polar", "paper-r101-cartesian"])
+@pytest.mark.parametrize("name", ["paper-r101-polar-single-frame", "paper-r101-cartesian-single-frame"])
 def test_r101_presets_build_and_map_onto_the_authors_keys(name):
     cfg = get_preset(name)
     model = build_model(cfg)

@@ -437,25 +437,37 @@ def paper_r50_cartesian_official() -> ModelConfig:
     return cfg
 
 
-def paper_r101_polar() -> ModelConfig:
-    """The paper's large setting (config only, needs GPUs): ResNet-101 at 512 x 1408 (features 32 x 88) and the
-    polar grid "increased to 384 x 96 only when a large backbone is used" (384 azimuth x 96 radius, 0-51.2 m)."""
-    cfg = paper_r50_polar()
-    cfg.name = "paper-r101-polar"
+def _r101(cfg: ModelConfig, name: str) -> ModelConfig:
+    """The paper's large setting on top of an R50 preset: ResNet-101 at 512 x 1408 (features 32 x 88) and the polar
+    grid "increased to 384 x 96 only when a large backbone is used" (384 azimuth x 96 radius, 0-51.2 m); a
+    Cartesian preset gets 192 x 192 cells over ±51.2 m (0.533 m), as many as 384 x 96 (as the R50 twins:
+    128 x 128 = 256 x 64)."""
+    cfg.name = name
     cfg.image_encoder.arch = "resnet101"
     cfg.data.image_size = (512, 1408)
     cfg.grid.n_azimuth, cfg.grid.n_radius = 384, 96
+    cfg.grid.n_x = cfg.grid.n_y = 192
     return cfg
+
+
+def paper_r101_polar() -> ModelConfig:
+    """The paper's R101 model (config only, needs GPUs): `polarbevdet-r50` (16 history frames, the temporal stereo)
+    with ResNet-101 at 512 x 1408 and the polar grid 384 x 96."""
+    return _r101(polarbevdet_r50(), "paper-r101-polar")
 
 
 def paper_r101_cartesian() -> ModelConfig:
-    """Its Cartesian twin: 192 x 192 cells over ±51.2 m (0.533 m), the same number of cells as 384 x 96, as
-    the R50 twins (128 x 128 = 256 x 64)."""
-    cfg = paper_r101_polar()
-    cfg.name = "paper-r101-cartesian"
-    cfg.grid.kind = "cartesian"
-    cfg.grid.n_x = cfg.grid.n_y = 192
-    return cfg
+    """Its Cartesian twin (192 x 192 cells, the same temporal and stereo branches)."""
+    return _r101(polarbevdet_r50_cartesian(), "paper-r101-cartesian")
+
+
+def paper_r101_polar_single_frame() -> ModelConfig:
+    """The R101 setting without history and stereo (`paper-r50-polar` scaled up): the single-frame ablation."""
+    return _r101(paper_r50_polar(), "paper-r101-polar-single-frame")
+
+
+def paper_r101_cartesian_single_frame() -> ModelConfig:
+    return _r101(paper_r50_cartesian(), "paper-r101-cartesian-single-frame")
 
 
 PRESETS: dict[str, Callable[[], ModelConfig]] = {
@@ -479,6 +491,8 @@ PRESETS: dict[str, Callable[[], ModelConfig]] = {
     "paper-r50-cartesian-official": paper_r50_cartesian_official,
     "paper-r101-polar": paper_r101_polar,
     "paper-r101-cartesian": paper_r101_cartesian,
+    "paper-r101-polar-single-frame": paper_r101_polar_single_frame,
+    "paper-r101-cartesian-single-frame": paper_r101_cartesian_single_frame,
 }
 
 

@@ -37,6 +37,7 @@ from torch import nn
 
 from polarbevdet.data.batch import Batch
 from polarbevdet.model.depth_net import depth_loss
+from polarbevdet.model.precision import float32_region, to_float32
 from polarbevdet.model.sae import SAE_POSITIONS
 from polarbevdet.model.temporal.memory import TemporalMemory
 
@@ -176,8 +177,9 @@ class BEVDetector(nn.Module):
                 depth_logits, stereo_features, geometry, batch.global_T_bev,
                 previous=None if memory is None else memory.stereo, sequence_start=batch.sequence_start)
             depth_logits = depth_logits + stereo_logits  # B, N, D, Hf, Wf  mono + stereo, before the softmax
-        depth_probs = depth_logits.softmax(dim=2)  # B, N, D, Hf, Wf
-        bev = self.view_transformer(depth_probs, context, geometry)  # B, C, rows, cols
+        with float32_region(depth_logits.device):  # the depth distribution and its pooling (model.precision)
+            depth_probs = to_float32(depth_logits).softmax(dim=2)  # B, N, D, Hf, Wf  float32
+            bev = self.view_transformer(depth_probs, to_float32(context), geometry)  # B, C, rows, cols  float32
         bev, next_memory = self.bev_stages(bev, global_T_bev=batch.global_T_bev, timestamps=batch.timestamps,
                                            sequence_start=batch.sequence_start, memory=memory,
                                            use_history=use_history)  # B, C_bev, rows, cols
@@ -192,7 +194,13 @@ class BEVDetector(nn.Module):
     # --------------------------------------------------------------------------------------------- loss
     def loss(self, batch: Batch, out: DetectorOutput, *,
              heatmap_normalizer: torch.Tensor | float | None = None) -> dict[str, torch.Tensor]:
-        """Weighted loss terms (sum them for the objective). `heatmap_normalizer`: see `CenterHead.loss`."""
+        """Weighted loss terms (sum them for the objective), float32 with autocast off whatever the step's precision
+        (`model.precision.POLICY`). `heatmap_normalizer`: see `CenterHead.loss`."""
+        with float32_region(out.depth_probs.device):
+            return self._loss(batch, out, heatmap_normalizer=heatmap_normalizer)
+
+    def _loss(self, batch: Batch, out: DetectorOutput, *,
+              heatmap_normalizer: torch.Tensor | float | None) -> dict[str, torch.Tensor]:
         losses: dict[str, torch.Tensor] = {}
         if batch.depth_target is not None and self.depth_loss_weight > 0:
             target = batch.depth_target.to(out.depth_probs.device)
@@ -221,7 +229,8 @@ class BEVDetector(nn.Module):
         if self.head is None:
             raise RuntimeError("this detector has no detection head")
         out = self.forward(batch, memory=memory)
-        return self.head.decode(out.head_out, **decode_kwargs), out.memory
+        with float32_region(out.bev.device):  # box decoding and NMS in float32 (model.precision.POLICY)
+            return self.head.decode(out.head_out, **decode_kwargs), out.memory
 
 
 def build_model(cfg) -> BEVDetector:

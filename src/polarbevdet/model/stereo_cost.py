@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.model.precision import float32_region
 
 MIN_DEPTH = 1e-5  # metres: a projected point must be in front of the previous camera (the authors' 1e-5)
 
@@ -110,8 +111,15 @@ def cost_volume(cur_features: torch.Tensor, prev_features: torch.Tensor, lin: to
 
     cur_features (B, N, C, H_s, W_s) (gradients flow), prev_features (B, M, C, H_s, W_s) (detached), lin / tau from
     `stereo_projection`, depths (B, N, K, H_s, W_s) metres -> (B, N, G, K, H_s, W_s) in the features' dtype, at
-    least float32 (half-precision features under autocast are sampled and correlated in float32).
+    least float32 (half-precision features under autocast are sampled and correlated in float32, autocast off:
+    `model.precision.POLICY`).
     """
+    with float32_region(cur_features.device):
+        return _cost_volume(cur_features, prev_features, lin, tau, depths, groups=groups, image_size=image_size)
+
+
+def _cost_volume(cur_features: torch.Tensor, prev_features: torch.Tensor, lin: torch.Tensor, tau: torch.Tensor,
+                 depths: torch.Tensor, *, groups: int, image_size: tuple[int, int]) -> torch.Tensor:
     cur_features = cur_features.to(torch.promote_types(cur_features.dtype, torch.float32))
     b, n, c, hs, ws = cur_features.shape
     m, k = prev_features.shape[1], depths.shape[2]
@@ -153,6 +161,14 @@ def cost_volume_reference(cur_features: torch.Tensor, prev_features: torch.Tenso
                           image_size: tuple[int, int]) -> torch.Tensor:
     """The obviously-correct dense version of `cost_volume`: for every (previous m, current n) camera pair,
     F.grid_sample of the whole previous map at every hypothesis point, masked by validity, averaged over m."""
+    with float32_region(cur_features.device):
+        return _cost_volume_reference(cur_features, prev_features, lin, tau, depths, groups=groups,
+                                      image_size=image_size)
+
+
+def _cost_volume_reference(cur_features: torch.Tensor, prev_features: torch.Tensor, lin: torch.Tensor,
+                           tau: torch.Tensor, depths: torch.Tensor, *, groups: int,
+                           image_size: tuple[int, int]) -> torch.Tensor:
     cur_features = cur_features.to(torch.promote_types(cur_features.dtype, torch.float32))
     b, n, c, hs, ws = cur_features.shape
     m, k = prev_features.shape[1], depths.shape[2]

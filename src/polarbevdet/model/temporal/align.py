@@ -25,6 +25,9 @@ The fast path pads the map by one column each side (circular, zeros or replicate
 (replicated), then calls `F.grid_sample(align_corners=True)`; every sample then lies inside the padded map,
 so grid_sample's own padding never acts. `bilinear_sample_reference` is the obviously-correct gather of the
 four neighbours with explicit index rules; the two agree (values and gradients w.r.t. the map, tests).
+
+Precision (`model.precision.POLICY`): positions are float64 and sampling runs in float32 with autocast off,
+whatever the map's dtype (a bf16 map of a bf16 training step is promoted; the result is float32).
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ import torch.nn.functional as F
 from polarbevdet.geometry.grids import BEVGrid, CartesianGrid, PolarGrid
 from polarbevdet.geometry.grids_torch import cartesian_to_polar, cell_centres
 from polarbevdet.model.circular import pad_bev
+from polarbevdet.model.precision import float32_region, to_float32
 
 ColumnMode = Literal["wrap", "zeros", "clamp"]
 COLUMN_MODES: tuple[str, ...] = ("wrap", "zeros", "clamp")
@@ -103,17 +107,20 @@ def _pad_columns(maps: torch.Tensor, columns: ColumnMode) -> torch.Tensor:
 def bilinear_sample(
     maps: torch.Tensor, u: torch.Tensor, v: torch.Tensor, inside: torch.Tensor, *, columns: ColumnMode
 ) -> torch.Tensor:
-    """maps (B, C, rows, cols) sampled at (u, v) (B, R, S) -> (B, C, R, S); see the module docstring."""
+    """maps (B, C, rows, cols) sampled at (u, v) (B, R, S) -> (B, C, R, S); see the module docstring. Float32 at
+    least (half-precision maps are promoted, autocast is off): the positions are never rounded to the map's dtype."""
+    maps = to_float32(maps)
     rows, cols = maps.shape[-2:]
-    padded = _pad_columns(maps, columns)  # B, C, rows, cols + 2
-    padded = torch.cat([padded[..., :1, :], padded, padded[..., -1:, :]], dim=-2)  # B, C, rows + 2, cols + 2
-    # padded index = index + 1; align_corners=True maps -1 / +1 to the first / last padded centre
-    gx = (u + 1.0) * (2.0 / (cols + 1)) - 1.0  # B, R, S
-    gy = (v + 1.0) * (2.0 / (rows + 1)) - 1.0  # B, R, S
-    ok = inside & (u >= -1.0) & (u <= cols) & (v >= -1.0) & (v <= rows)  # always true where inside
-    grid = torch.stack([gx, gy], dim=-1).to(maps.dtype)  # B, R, S, 2
-    out = F.grid_sample(padded, grid, mode="bilinear", padding_mode="zeros", align_corners=True)  # B, C, R, S
-    return out * ok.unsqueeze(1).to(out.dtype)
+    with float32_region(maps.device):
+        padded = _pad_columns(maps, columns)  # B, C, rows, cols + 2
+        padded = torch.cat([padded[..., :1, :], padded, padded[..., -1:, :]], dim=-2)  # B, C, rows + 2, cols + 2
+        # padded index = index + 1; align_corners=True maps -1 / +1 to the first / last padded centre
+        gx = (u + 1.0) * (2.0 / (cols + 1)) - 1.0  # B, R, S  (float64 positions)
+        gy = (v + 1.0) * (2.0 / (rows + 1)) - 1.0  # B, R, S
+        ok = inside & (u >= -1.0) & (u <= cols) & (v >= -1.0) & (v <= rows)  # always true where inside
+        grid = torch.stack([gx, gy], dim=-1).to(maps.dtype)  # B, R, S, 2  float32 (or float64 maps' float64)
+        out = F.grid_sample(padded, grid, mode="bilinear", padding_mode="zeros", align_corners=True)  # B, C, R, S
+        return out * ok.unsqueeze(1).to(out.dtype)
 
 
 def bilinear_sample_reference(
@@ -122,6 +129,7 @@ def bilinear_sample_reference(
     """The slow, explicit twin of `bilinear_sample`: weighted sum of the four neighbouring cell centres."""
     if columns not in COLUMN_MODES:
         raise ValueError(f"columns '{columns}': expected one of {', '.join(COLUMN_MODES)}")
+    maps = to_float32(maps)
     b, c, rows, cols = maps.shape
     u0, v0 = torch.floor(u), torch.floor(v)  # B, R, S
     fu, fv = (u - u0).to(maps.dtype), (v - v0).to(maps.dtype)  # B, R, S  fractions in [0, 1)

@@ -16,6 +16,9 @@ current frame (identity motion, Δt = 0) before fusing. The returned memory hold
 frame in one resampling; `"recursive"` stores the maps already aligned to the current frame and re-warps them
 at every step, as the authors (SOLOFusion) do, so the interpolation blur and the zeros beyond r_max of the
 intermediate frames compound (docs/temporal.md measures the difference).
+
+Precision: the whole fusion (alignment, time channel, both 1x1 convs) runs in float32 with autocast off, as the
+authors' `@force_fp32` `fuse_history`; its output is float32 and the memory holds float32 maps.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import torch
 from torch import nn
 
 from polarbevdet.geometry.grids import BEVGrid
+from polarbevdet.model.precision import float32_region, to_float32
 from polarbevdet.model.temporal.align import align_bev, relative_motion
 from polarbevdet.model.temporal.memory import TemporalMemory
 
@@ -107,6 +111,13 @@ class TemporalFusion(nn.Module):
     ) -> tuple[torch.Tensor, TemporalMemory]:
         """bev (B, C, rows, cols), global_T_bev (B, 4, 4) float64, timestamps (B,) µs, sequence_start (B,) bool
         -> (fused (B, C', rows, cols), the memory for the next step)."""
+        with float32_region(bev.device):  # as the authors' @force_fp32 fuse_history (model.precision.POLICY)
+            return self._fuse(to_float32(bev), global_T_bev=global_T_bev, timestamps=timestamps,
+                              sequence_start=sequence_start, memory=memory, use_history=use_history)
+
+    def _fuse(self, bev: torch.Tensor, *, global_T_bev: torch.Tensor, timestamps: torch.Tensor,
+              sequence_start: torch.Tensor | None, memory: TemporalMemory | None,
+              use_history: bool) -> tuple[torch.Tensor, TemporalMemory]:
         b, c, rows, cols = bev.shape
         if c != self.in_channels:
             raise ValueError(f"temporal fusion built for {self.in_channels} channels, got a map of {c}")

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import torch
 
+from polarbevdet.model.precision import to_float32
 from polarbevdet.model.temporal.stereo_memory import StereoMemory
 
 _KEYS = ("maps", "global_T_bev", "timestamps", "valid")
@@ -82,7 +83,8 @@ class TemporalMemory:
         if t < 1:
             raise ValueError(f"history_frames={history_frames}: a memory needs at least one frame")
         b = bev.shape[0]
-        maps = bev.detach().unsqueeze(1).expand(b, t, *bev.shape[1:]).clone()  # B, T, C, rows, cols
+        # float32 whatever the step's dtype (model.precision.POLICY): a bf16 training step stores float32 maps
+        maps = to_float32(bev.detach()).unsqueeze(1).expand(b, t, *bev.shape[1:]).clone()  # B, T, C, rows, cols
         poses = global_T_bev.detach().to(device=bev.device, dtype=torch.float64)  # B, 4, 4
         stamps = timestamps.to(device=bev.device, dtype=torch.int64)  # B
         return TemporalMemory(maps=maps, global_T_bev=poses.unsqueeze(1).expand(b, t, 4, 4).clone(),
