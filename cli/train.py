@@ -51,6 +51,12 @@ def register(app: typer.Typer) -> None:
                                              help="cpu, cuda or cuda:N (default: cuda when available)."),
         resume: bool = typer.Option(False, "--resume", help="continue the run in --run-dir from its newest valid "
                                                             "checkpoint, with the same data order and RNG state."),
+        dry_run: bool = typer.Option(
+            False, "--dry-run", help="print and write RUN_DIR/dry_run.json, the resolved run (total batch, lr, "
+                                     "iterations, EMA warm-up, phases, AMP, precision policy), without training."),
+        world_size: Optional[int] = typer.Option(
+            None, "--world-size", metavar="P", help="with --dry-run: resolve the run for P processes (default: this "
+                                                    "launch's, 1 without torchrun)."),
         init_from: Optional[Path] = typer.Option(
             None, "--init-from", metavar="FILE", help="start a new run from this checkpoint's weights (a file or run "
                                                       "directory; its EMA weights when present) with a fresh "
@@ -65,6 +71,18 @@ def register(app: typer.Typer) -> None:
             preset=preset, overrides=list(set_ or []), recipe=recipe, infos=infos, dataroot=dataroot, split=split,
             run_dir=run_dir, epochs=epochs, max_steps=max_steps, max_minutes=max_minutes, batch_size=batch_size,
             workers=workers, device=device, resume=resume, command=["polarbev", *sys.argv[1:]], init_from=init_from)
+        if world_size is not None and not dry_run:
+            from polarbevdet.errors import UserError
+
+            raise UserError("--world-size needs --dry-run (a real run takes its processes from torchrun)")
+        if dry_run:
+            import os
+
+            from polarbevdet.engine.dry_run import dry_run as resolve_dry_run, print_dry_run
+
+            doc, path = resolve_dry_run(request, world_size=world_size or int(os.environ.get("WORLD_SIZE", "1")))
+            print_dry_run(doc, path)
+            return
         try:
             summary = run_training(request)
         except TrainingDiverged as exc:

@@ -192,3 +192,9 @@ def restore_torch_threads():
     n = torch.get_num_threads()
     yield
     torch.set_num_threads(n)
+
+
+def test_the_docs_table_is_the_policy():
+    text = (Path(__file__).resolve().parents[2] / "docs" / "training.md").read_text()
+    for entry in POLICY:
+        assert f"| {entry.op} | {entry.authors} | {entry.ours} (`{entry.where}`) | {entry.why} |" in text, entry.op

@@ -112,6 +112,9 @@ def build_train_request(*, preset: str | None, overrides: Sequence[str], recipe:
             extra.append(f"{key}={value}")
     if epochs is not None and max_steps is None:  # --epochs N sets the length in epochs (a stored max_steps goes)
         extra.append("max_steps=none")
+    keys = {item.split("=", 1)[0].strip() for item in train_over}
+    if (batch_size is not None or "batch_size" in keys) and "total_batch" not in keys:
+        extra.append("total_batch=none")  # an explicit batch per process: the total follows it (linear lr rule)
     train_cfg = apply_train_overrides(base, extra)
     if dataroot is not None:
         root = Path(dataroot)

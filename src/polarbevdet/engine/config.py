@@ -6,10 +6,12 @@ go to the `TrainConfig`, all others to the model config.
 
 Recipes (facts §2 "Optimization", the authors' `r50_704x256_24e.py` / `_60e.py`):
 - `paper-24e`: AdamW, lr 1e-4 at a total batch of 32 scaled linearly with the real total batch
-  (batch × accumulation × processes), weight decay 1e-7, constant lr (no warm-up, no decay), gradient-norm
+  (batch × accumulation × processes; by default the recipe keeps the authors' total of 32 on any number of
+  processes that divides it, `total_batch`), weight decay 1e-7, constant lr (no warm-up, no decay), gradient-norm
   clipping 5, EMA (momentum 0.001, warm-up 2000 steps: m(x) = 0.999·e^{−(1+x)/2000} + 0.001), the first 4
   epochs single-frame (velocity weight 0.2; temporal history filled from the current frame), 24 epochs,
-  8 samples per GPU, mixed precision on CUDA.
+  mixed precision on CUDA. The EMA warm-up is counted in samples (2000 iterations of 32), so its share of the
+  run does not change with the total batch; so is the single-frame phase (epochs).
 - `paper-60e`: the same for 60 epochs with weight decay 1e-2.
 - `tiny-cpu`: what makes the tiny presets learn fast on 2 CPU cores (scripts/learn_synthetic.py): a much
   higher lr with warm-up and a linear tail, batch 4, and for temporal models 4 interleaved stream groups
@@ -29,6 +31,7 @@ from polarbevdet.utils import typed_config
 
 Schedule = Literal["constant", "cosine", "linear_tail"]
 AmpMode = Literal["auto", "off", "bf16", "fp16"]
+Fp16Scale = Literal["dynamic", "authors"]
 
 
 @dataclass
@@ -54,6 +57,9 @@ class EMAConfig:
     enabled: bool = True
     momentum: float = 0.001  # final update weight (decay 0.999)
     warmup_steps: int = 2000  # m(x) = (1 - momentum)·exp(-(1 + x) / warmup_steps) + momentum
+    # the total batch `warmup_steps` is counted at (paper recipes: the authors' 32): at another total batch the
+    # warm-up spans the same number of samples (engine.schedule.ema_warmup_steps); None = in steps, any batch
+    warmup_batch: int | None = None
 
 
 @dataclass
@@ -63,10 +69,17 @@ class TrainConfig:
     # the run's length in optimiser steps; None = epochs x batches per epoch / accumulate. Set by --max-steps and
     # stored with the run, so that --resume keeps it unless it is changed on purpose
     max_steps: int | None = None
-    batch_size: int = 8  # samples per process and micro-step
+    batch_size: int = 8  # samples per process and micro-step (resolved from total_batch when that is set)
+    # the total batch the recipe is sized for (paper recipes: the authors' 4 GPUs x 8 = 32): samples per process =
+    # total_batch / (processes x accumulate), a one-line error when that does not divide; an explicit
+    # --batch-size clears it (engine.schedule.resolve_batch). None = batch_size per process, any process count
+    total_batch: int | None = None
     accumulate: int = 1  # micro-steps per optimiser step (gradient accumulation)
     seed: int = 0  # model init, data order and augmentation
     amp: AmpMode = "auto"  # auto: bf16 on CUDA when supported, else fp16 with a loss scaler; off on the CPU
+    # fp16 loss scale: "dynamic" (torch GradScaler) or "authors" (their WarmupFp16OptimizerHook: a static 1.0 for
+    # the first quarter epoch of the authors' run, 879 // 4 iterations of 32 samples, then a static 512)
+    fp16_scale: Fp16Scale = "dynamic"
     # authors' SequentialControlHook: the first epochs run without history and with the velocity loss x 0.2;
     # a single-frame model (no history) stays in that phase for the whole run
     single_frame_epochs: int = 4
@@ -91,11 +104,14 @@ class TrainConfig:
 
 # ------------------------------------------------------------------------------------------------ recipes
 def paper_24e() -> TrainConfig:
-    return TrainConfig(recipe="paper-24e")
+    cfg = TrainConfig(recipe="paper-24e", total_batch=32)
+    cfg.ema.warmup_batch = 32
+    return cfg
 
 
 def paper_60e() -> TrainConfig:
-    cfg = TrainConfig(recipe="paper-60e", epochs=60)
+    cfg = paper_24e()
+    cfg.recipe, cfg.epochs = "paper-60e", 60
     cfg.optim.weight_decay = 1e-2
     return cfg
 
@@ -137,6 +153,8 @@ def validate_train_config(cfg: TrainConfig) -> TrainConfig:
     if cfg.max_steps is not None:
         positive("max_steps", cfg.max_steps)
     positive("batch_size", cfg.batch_size)
+    if cfg.total_batch is not None:
+        positive("total_batch", cfg.total_batch)
     positive("accumulate", cfg.accumulate)
     positive("log_every", cfg.log_every)
     positive("checkpoint_every", cfg.checkpoint_every)
@@ -173,6 +191,8 @@ def validate_train_config(cfg: TrainConfig) -> TrainConfig:
     if not 0.0 < e.momentum <= 1.0:
         raise UserError(f"train.ema.momentum={e.momentum}: expected a number in (0, 1]")
     positive("ema.warmup_steps", e.warmup_steps)
+    if e.warmup_batch is not None:
+        positive("ema.warmup_batch", e.warmup_batch)
     return cfg
 
 

@@ -33,6 +33,7 @@ from polarbevdet.engine.optim import build_optimizer, lr_at, set_lr
 from polarbevdet.engine.resources import resolve_workers_threads
 from polarbevdet.engine.rundir import RunDir
 from polarbevdet.engine.run_plan import RunPlan, check_resumed_data, data_identity, length_change_note, resolve_plan
+from polarbevdet.engine.schedule import Fp16ScaleSchedule, ema_warmup_steps, resolve_batch
 from polarbevdet.engine.setup import TrainData, amp_setup, build_train_data, build_train_model, config_difference
 from polarbevdet.engine.step import StepOptions, TrainingInterrupted, optimizer_step, unwrap
 from polarbevdet.errors import UserError
@@ -125,12 +126,14 @@ class _Session:
     elapsed_before: float = 0.0
     memories: list = field(default_factory=list)
     init_record: dict[str, Any] | None = None
+    scale_schedule: Fp16ScaleSchedule | None = None  # train.fp16_scale=authors with fp16
 
 
 def _build(req: TrainRequest, run: RunDir, ctx: DistContext) -> _Session:
     """Configs, data, model, optimiser and the checkpoint to resume from: every check, no write."""
     plan = resolve_plan(run=run, resume=req.resume, preset=req.preset, model_cfg=req.model_cfg,
                         train_cfg=req.train_cfg)
+    plan.train_cfg = resolve_batch(plan.train_cfg, ctx.world_size)  # the recipe's total batch over these processes
     model_cfg, train_cfg = plan.model_cfg, plan.train_cfg
     light_data = train_cfg.data_cache_mib > 0 and not model_cfg.augment.image_aug
     workers, threads = resolve_workers_threads(workers=train_cfg.workers, threads=train_cfg.threads,
@@ -158,12 +161,15 @@ def _build(req: TrainRequest, run: RunDir, ctx: DistContext) -> _Session:
         init_record = init_weights_from(model, init_from)
     peak = learning_rate(train_cfg, ctx.world_size)
     optimizer = build_optimizer(model, train_cfg.optim, lr=peak)
-    ema = ModelEMA(model, momentum=train_cfg.ema.momentum, warmup_steps=train_cfg.ema.warmup_steps) \
+    ema = ModelEMA(model, momentum=train_cfg.ema.momentum, warmup_steps=ema_warmup_steps(train_cfg, ctx.world_size)) \
         if train_cfg.ema.enabled else None
-    amp_dtype, scaler = amp_setup(train_cfg.amp, ctx.device)
+    scale_schedule = Fp16ScaleSchedule.authors(total_batch(train_cfg, ctx.world_size)) \
+        if train_cfg.fp16_scale == "authors" else None
+    amp_dtype, scaler = amp_setup(train_cfg.amp, ctx.device, fp16_scale=train_cfg.fp16_scale,
+                                  scale_schedule=scale_schedule)
     s = _Session(plan=plan, data=data, model=model, optimizer=optimizer, ema=ema, amp_dtype=amp_dtype, scaler=scaler,
                  peak=peak, total_steps=steps, workers=workers, threads=threads, identity=identity, ckpt=ckpt,
-                 memories=[None] * data.stream_groups, init_record=init_record)
+                 memories=[None] * data.stream_groups, init_record=init_record, scale_schedule=scale_schedule)
     if ckpt is not None:
         s.step, s.elapsed_before, s.memories = _restore(ckpt, model=model, optimizer=optimizer, ema=ema, scaler=scaler,
                                                         preset=plan.preset, model_cfg=model_cfg, ctx=ctx,
@@ -276,8 +282,10 @@ def _train(req: TrainRequest, run: RunDir, ctx: DistContext, s: _Session) -> Tra
                 lr = lr_at(s.step, total_steps=s.total_steps, peak=s.peak, cfg=cfg.optim)
                 set_lr(s.optimizer, lr)
                 vel_w = model_cfg.head.velocity_weight * (cfg.single_frame_velocity_weight if single else 1.0)
+                next_scale = None if s.scale_schedule is None or s.scaler is None else \
+                    s.scale_schedule.scale_at(s.step + 1)
                 options = StepOptions(amp_dtype=s.amp_dtype, grad_clip=cfg.optim.grad_clip,
-                                      use_history=not single, velocity_weight=vel_w)
+                                      use_history=not single, velocity_weight=vel_w, next_loss_scale=next_scale)
                 group = s.step % len(s.memories)
                 result = optimizer_step(model=train_model, optimizer=s.optimizer, scaler=s.scaler, ema=s.ema,
                                         micro_batches=micro, step=s.step, ctx=ctx, options=options,

@@ -5,6 +5,7 @@
     run_dir/curves.png           loss terms and lr over steps (matplotlib), refreshed at each checkpoint
     run_dir/checkpoints/step_<N>.pt   atomic checkpoints, the newest `keep_checkpoints` kept
     run_dir/summary.json         written when the run ends (steps, time, why it stopped, final checkpoint)
+    run_dir/dry_run.json         `train --dry-run`: the resolved run (batch, lr, lengths, EMA, phases, precision)
 
 A new run needs a run directory that does not exist, is empty, or holds a run that never reached step 1 (only
 config.json and an empty checkpoints/: a start that was killed before its first step is not a run, and a fresh
@@ -23,6 +24,8 @@ from typing import Any, Iterable
 
 from polarbevdet.errors import UserError
 from polarbevdet.utils.atomic import atomic_path, write_text_atomic
+
+DRY_RUN_NAME = "dry_run.json"  # what `train --dry-run` writes; a folder holding only it is still a new run's
 
 
 class RunDir:
@@ -64,14 +67,14 @@ class RunDir:
 
     # --------------------------------------------------------------------------------------- checks
     def check_new(self) -> None:
-        if self.path.is_dir() and any(self.path.iterdir()) and not self.never_started():
+        if self.path.is_dir() and any(p.name != DRY_RUN_NAME for p in self.path.iterdir()) and not self.never_started():
             raise UserError(f"--run-dir {self.path}: exists and is not empty; pass --resume to continue that "
                             "run, or choose a new folder")
 
     def never_started(self) -> bool:
         """A run folder of polarbev train whose run never finished a logged step or a checkpoint."""
         names = {p.name for p in self.path.iterdir()} if self.path.is_dir() else set()
-        if "config.json" not in names or not names <= {"config.json", "checkpoints", "metrics.jsonl"}:
+        if "config.json" not in names or not names <= {"config.json", "checkpoints", "metrics.jsonl", DRY_RUN_NAME}:
             return False
         if self.checkpoints.is_dir() and any(self.checkpoints.iterdir()):
             return False

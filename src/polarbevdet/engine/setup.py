@@ -93,7 +93,7 @@ def is_temporal_config(model_cfg) -> bool:
 
 
 def build_train_data(*, model_cfg, train_cfg: TrainConfig, infos: Path, dataroot: Path,
-                     ctx: DistContext) -> TrainData:
+                     ctx: DistContext, check: bool = True) -> TrainData:
     from polarbevdet.data.infos import load_infos
 
     records = load_infos(infos)
@@ -105,7 +105,8 @@ def build_train_data(*, model_cfg, train_cfg: TrainConfig, infos: Path, dataroot
                                cache_mib=train_cfg.data_cache_mib)
     data = TrainData(dataset=dataset, train_cfg=train_cfg, ctx=ctx, temporal=is_temporal_config(model_cfg),
                      infos_name=Path(infos).name, records=records)
-    data.check_batches()
+    if check:  # (train --dry-run reports a data set too small for the batch instead)
+        data.check_batches()
     return data
 
 
@@ -138,16 +139,24 @@ def check_pretrained(preset: str, model_cfg, *, explicit_none: bool) -> None:
                     "--set image_encoder.pretrained=none to train from scratch on purpose")
 
 
-def amp_setup(mode: str, device: torch.device) -> tuple[torch.dtype | None, torch.amp.GradScaler | None]:
-    """(autocast dtype or None, loss scaler or None) for `train.amp` on `device`."""
+def amp_setup(mode: str, device: torch.device, *, fp16_scale: str = "dynamic",
+              scale_schedule=None) -> tuple[torch.dtype | None, torch.amp.GradScaler | None]:
+    """(autocast dtype or None, loss scaler or None) for `train.amp` on `device`. fp16 gets a GradScaler: dynamic,
+    or with `fp16_scale="authors"` a static one that the step sets from `scale_schedule`
+    (`engine.schedule.Fp16ScaleSchedule`: it starts at the schedule's step-0 scale and never grows or backs off)."""
     if mode == "off" or (mode == "auto" and device.type != "cuda"):
         return None, None
     if device.type != "cuda":
         if mode == "fp16":
-            raise UserError("train.amp=fp16 needs CUDA; use bf16 or off on the CPU")
+            raise UserError("train.amp=fp16 needs CUDA (half-precision convolutions have no CPU kernels here); use "
+                            "train.amp=bf16 or off on the CPU")
         return torch.bfloat16, None
     if mode == "bf16" or (mode == "auto" and torch.cuda.is_bf16_supported()):
         return torch.bfloat16, None
+    if fp16_scale == "authors":
+        # the step sets the scale with update(new_scale) after every step, which overrides growth and back-off
+        return torch.float16, torch.amp.GradScaler("cuda", init_scale=scale_schedule.scale_at(0),
+                                                   growth_interval=2 ** 31 - 1)
     return torch.float16, torch.amp.GradScaler("cuda")
 
 

@@ -62,6 +62,9 @@ class StepOptions:
     grad_clip: float = 0.0
     use_history: bool = True
     velocity_weight: float = 1.0  # set on the head for this step (the authors' single-frame phase: 0.2)
+    # a static fp16 loss scale: the scale of the next step (engine.schedule.Fp16ScaleSchedule); None = the
+    # scaler's own dynamic update
+    next_loss_scale: float | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -142,10 +145,12 @@ def optimizer_step(
     grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
     skipped = False
     if scaler is not None:
-        before = scaler.get_scale()
+        skipped = ctx.any(not math.isfinite(grad_norm))  # GradScaler.step skips such a step (inf/NaN gradients)
         scaler.step(optimizer)
-        scaler.update()
-        skipped = scaler.get_scale() < before
+        if options.next_loss_scale is not None:
+            scaler.update(float(options.next_loss_scale))  # static: the authors' scale, never lowered on a skip
+        else:
+            scaler.update()
     else:
         if ctx.any(not math.isfinite(grad_norm)):
             raise TrainingDiverged(f"step {step}: the gradient norm is {grad_norm} (non-finite); training stopped")
