@@ -198,3 +198,27 @@ def test_the_docs_table_is_the_policy():
     text = (Path(__file__).resolve().parents[2] / "docs" / "training.md").read_text()
     for entry in POLICY:
         assert f"| {entry.op} | {entry.authors} | {entry.ours} (`{entry.where}`) | {entry.why} |" in text, entry.op
+
+
+def test_train_amp_bf16_runs_on_the_cpu_and_fp16_is_one_line(data_samples_infos, tmp_path, capsys,
+                                                             restore_torch_threads):
+    from conftest import FAST_TRAIN_SET
+    from polarbevdet_cli.main import main
+
+    sets = [a for item in FAST_TRAIN_SET for a in ("--set", item)]
+    base = ["train", "--preset", "tiny-temporal-polar", "--infos", str(data_samples_infos), "--dataroot",
+            str(DATA_SAMPLES), "--max-steps", "2", "--batch-size", "2", *sets]
+    assert main([*base, "--run-dir", str(tmp_path / "bf16"), "--set", "train.amp=bf16"]) == 0
+    ckpt = torch.load(tmp_path / "bf16" / "checkpoints" / "step_0000002.pt", weights_only=True)
+    mine = ckpt["memory"][0]  # rank 0: one state per stream group (tiny-cpu streams 4)
+    states = [m for m in (mine if isinstance(mine, list) else [mine]) if m is not None]
+    assert states and all(m["maps"].dtype == torch.float32 for m in states)
+    import json
+
+    logged = [json.loads(x) for x in (tmp_path / "bf16" / "metrics.jsonl").read_text().splitlines()]
+    assert all(math.isfinite(r["loss"]) for r in logged) and len(logged) == 2
+    capsys.readouterr()
+    assert main([*base, "--run-dir", str(tmp_path / "fp16"), "--set", "train.amp=fp16"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "train.amp=fp16 needs CUDA" in err[0], err
+    assert not (tmp_path / "fp16").exists()
