@@ -41,8 +41,10 @@ def register(app: typer.Typer) -> None:
             None, "--max-steps", metavar="N", help="the run's length: N optimiser steps, whatever the epochs (the lr "
                                                    "schedule spans them; stored, so --resume keeps it)."),
         max_minutes: Optional[float] = typer.Option(
-            None, "--max-minutes", metavar="M", help="stop (with a checkpoint) when the run has trained M minutes "
-                                                     "(every session of a resumed run counts)."),
+            None, "--max-minutes", metavar="M", help="without --epochs/--max-steps: a short timing run sizes the run "
+                                                     "(and its lr schedule) to end inside M minutes; always a guard "
+                                                     "that stops (with a checkpoint) when the run has trained M "
+                                                     "minutes (every session of a resumed run counts)."),
         batch_size: Optional[int] = typer.Option(None, "--batch-size", metavar="B",
                                                  help="samples per process and step (default: the recipe's)."),
         workers: Optional[int] = typer.Option(None, "--workers", metavar="N",
@@ -57,6 +59,18 @@ def register(app: typer.Typer) -> None:
         world_size: Optional[int] = typer.Option(
             None, "--world-size", metavar="P", help="with --dry-run: resolve the run for P processes (default: this "
                                                     "launch's, 1 without torchrun)."),
+        eval_infos: Optional[Path] = typer.Option(
+            None, "--eval-infos", metavar="DIR", help="score the EMA weights at checkpoints on this prepare-data "
+                                                      "folder's --eval-split: metrics.jsonl, curves.png, best.pt."),
+        eval_split: Optional[str] = typer.Option(None, "--eval-split", metavar="NAME",
+                                                 help="with --eval-infos: the split to score (val, synth_val, ...)."),
+        eval_every: Optional[int] = typer.Option(
+            None, "--eval-every", metavar="N", help="with --eval-infos: every N steps (a multiple of "
+                                                    "train.checkpoint_every; default: every checkpoint) and at the end."),
+        eval_dataroot: Optional[Path] = typer.Option(
+            None, "--eval-dataroot", metavar="DIR", help="with --eval-infos: its dataroot (default: --dataroot)."),
+        eval_split_file: Optional[Path] = typer.Option(
+            None, "--eval-split-file", metavar="FILE", help="with --eval-infos: a custom split file of --eval-split."),
         init_from: Optional[Path] = typer.Option(
             None, "--init-from", metavar="FILE", help="start a new run from this checkpoint's weights (a file or run "
                                                       "directory; its EMA weights when present) with a fresh "
@@ -70,7 +84,9 @@ def register(app: typer.Typer) -> None:
         request = build_train_request(
             preset=preset, overrides=list(set_ or []), recipe=recipe, infos=infos, dataroot=dataroot, split=split,
             run_dir=run_dir, epochs=epochs, max_steps=max_steps, max_minutes=max_minutes, batch_size=batch_size,
-            workers=workers, device=device, resume=resume, command=["polarbev", *sys.argv[1:]], init_from=init_from)
+            workers=workers, device=device, resume=resume, command=["polarbev", *sys.argv[1:]], init_from=init_from,
+            eval_options=dict(infos=eval_infos, split=eval_split, every=eval_every, dataroot=eval_dataroot,
+                              split_file=eval_split_file))
         if world_size is not None and not dry_run:
             from polarbevdet.errors import UserError
 
@@ -83,6 +99,10 @@ def register(app: typer.Typer) -> None:
             doc, path = resolve_dry_run(request, world_size=world_size or int(os.environ.get("WORLD_SIZE", "1")))
             print_dry_run(doc, path)
             return
+        if max_minutes is not None and epochs is None and max_steps is None and not resume:
+            from polarbevdet.engine.budget import size_to_minutes
+
+            request = size_to_minutes(request, max_minutes, message=lambda text: print(text, file=sys.stderr))
         try:
             summary = run_training(request)
         except TrainingDiverged as exc:

@@ -133,15 +133,14 @@ def train_steps(presets, batches, infos: Path, device: torch.device, *, quick: b
                         losses.append(r.total)
                         if i >= 2:
                             times.append(ms)
+                    row.update(status="ok", step_ms=statistics.median(times),
+                               finite=all(map(math.isfinite, losses)))
+                    if device.type == "cuda":
+                        row["peak_memory_gib"] = round(torch.cuda.max_memory_allocated(device) / 2 ** 30, 2)
                 except torch.cuda.OutOfMemoryError:
-                    rows.append({**row, "status": "out of memory"})
-                    del m, opt
-                    continue
-                row.update(status="ok", step_ms=statistics.median(times), finite=all(map(math.isfinite, losses)))
-                if device.type == "cuda":
-                    row["peak_memory_gib"] = round(torch.cuda.max_memory_allocated(device) / 2 ** 30, 2)
+                    row["status"] = "out of memory"
                 rows.append(row)
-                del m, opt
+                del m, opt, memory
     return rows
 
 

@@ -5,7 +5,7 @@ arbitrary classes):
     format "polarbevdet-checkpoint", schema, preset, model_config (JSON text), train_config (JSON text),
     step (optimiser steps done), epoch, micro_batches (data position), elapsed_s,
     model (state dict), ema (state dict or None), optimizer, scaler (or None), memory (temporal, or None),
-    rng {torch, cuda, numpy, python}, meta {...}.
+    rng {torch, cuda, numpy, python}; a training run's payload is built by `engine.train_state`.
 Files are `run_dir/checkpoints/step_<000123>.pt`; `.tmp` files of an interrupted write are ignored.
 `resolve_checkpoint(path)` accepts a checkpoint file or a run directory (its newest valid checkpoint).
 """

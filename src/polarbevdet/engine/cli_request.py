@@ -58,7 +58,7 @@ def build_train_request(*, preset: str | None, overrides: Sequence[str], recipe:
                         dataroot: Path | None, split: str | None, run_dir: Path, epochs: int | None,
                         max_steps: int | None, max_minutes: float | None, batch_size: int | None, workers: int | None,
                         device: str | None, resume: bool, command: list[str],
-                        init_from: Path | None = None) -> TrainRequest:
+                        init_from: Path | None = None, eval_options: dict | None = None) -> TrainRequest:
     from polarbevdet.data.dataroot import default_dataroot
     from polarbevdet.engine.distributed import resolve_device
     from polarbevdet.model.config import apply_overrides, get_preset
@@ -122,9 +122,14 @@ def build_train_request(*, preset: str | None, overrides: Sequence[str], recipe:
         root = Path(stored["data"]["dataroot"])  # --resume: the run's own dataroot
     else:
         root = default_dataroot()
+    from polarbevdet.engine.periodic_eval import build_eval_spec
+
+    eval_spec = build_eval_spec(**(eval_options or {}), checkpoint_every=train_cfg.checkpoint_every,
+                                train_dataroot=root) if eval_options else None
     return TrainRequest(preset=preset, model_cfg=model_cfg, train_cfg=train_cfg, infos=resolve_infos(infos, split),
                         dataroot=root, run_dir=run.path, max_minutes=max_minutes, device=device, resume=resume,
-                        command=command, init_from=Path(init_from) if init_from is not None else None)
+                        command=command, init_from=Path(init_from) if init_from is not None else None,
+                        eval_spec=eval_spec)
 
 
 def _stored_preset(run: RunDir) -> str:

@@ -98,6 +98,7 @@ class TrainConfig:
     # steps hold different sequences (data.sequence_sampler.InterleavedStreams); 1 = the authors' (64 slots)
     stream_groups: int = 1
     sync_bn: bool = False  # SyncBatchNorm across processes (CUDA only)
+    tensorboard: bool = True  # event files in RUN_DIR/tensorboard when the tensorboard package is installed
     optim: OptimConfig = field(default_factory=OptimConfig)
     ema: EMAConfig = field(default_factory=EMAConfig)
 

@@ -22,6 +22,8 @@ MARKER_MAX_POINTS = 20  # records up to which every line gets markers
 LINE_STYLES = ("-", "--", "-.", ":")
 EVAL_PREFIX = "eval/"
 EVAL_FIRST = ("eval/NDS", "eval/mAP")  # drawn first, in this order; other eval/* keys follow sorted
+# what the evaluation panel draws (the per-class APs and TP errors are in metrics.jsonl and TensorBoard)
+EVAL_PANEL = ("eval/NDS", "eval/mAP")  # (TP errors > 1 would crush their scale)
 
 
 def _value(record: dict[str, Any], key: str) -> float:
@@ -48,9 +50,11 @@ def curves_figure(records: Sequence[dict[str, Any]]):
     from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
+    evals = [r for r in records if any(k.startswith(EVAL_PREFIX) for k in r)]  # evaluation records
+    records = [r for r in records if "loss" in r or not any(k.startswith(EVAL_PREFIX) for k in r)]  # training log
     steps = [int(r["step"]) for r in records]  # R
     terms = sorted({k for r in records for k in r if k.startswith("loss_")})
-    metrics = eval_keys(records)
+    metrics = [k for k in eval_keys(evals) if k in EVAL_PANEL]
     marker = {"marker": "o", "markersize": 3.5} if len(records) <= MARKER_MAX_POINTS else {}
     ratios = [3, 1] + ([1.4] if metrics else [])
     fig = Figure(figsize=(11, 7 + (2 if metrics else 0)), layout="constrained")
@@ -77,7 +81,7 @@ def curves_figure(records: Sequence[dict[str, Any]]):
     if metrics:
         ax_ev = axes[2]
         for i, key in enumerate(metrics):
-            pts = [(s, _value(r, key)) for s, r in zip(steps, records) if key in r]
+            pts = [(int(r["step"]), _value(r, key)) for r in evals if key in r]
             xs, ys = [p[0] for p in pts], [p[1] for p in pts]
             last = next((y for y in reversed(ys) if math.isfinite(y)), float("nan"))
             ax_ev.plot(xs, ys, color=colours[i % len(colours)], lw=1.5, marker="o", markersize=4,
@@ -90,8 +94,9 @@ def curves_figure(records: Sequence[dict[str, Any]]):
     bottom = axes[-1]
     bottom.set_xlabel("optimiser step")
     bottom.xaxis.set_major_locator(MaxNLocator(integer=True))
-    if steps:
-        bottom.set_xlim(*_step_limits(steps))
+    all_steps = steps + [int(r["step"]) for r in evals]
+    if all_steps:
+        bottom.set_xlim(*_step_limits(all_steps))
     return fig
 
 

@@ -12,8 +12,6 @@ and resumed therefore ends with the same weights, bit for bit, as one that never
 
 from __future__ import annotations
 
-import json
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -22,8 +20,7 @@ from typing import Any
 
 import torch
 
-from polarbevdet.engine.checkpoint import (Checkpoint, capture_rng, checkpoint_name, newest_valid_checkpoint,
-                                           prune_checkpoints, restore_rng, save_checkpoint)
+from polarbevdet.engine.checkpoint import Checkpoint, newest_valid_checkpoint
 from polarbevdet.engine.config import (TrainConfig, learning_rate, run_length_text, total_batch, total_steps,
                                        train_config_to_dict)
 from polarbevdet.engine.distributed import DistContext, init_distributed, shutdown_distributed
@@ -34,8 +31,9 @@ from polarbevdet.engine.resources import resolve_workers_threads
 from polarbevdet.engine.rundir import RunDir
 from polarbevdet.engine.run_plan import RunPlan, check_resumed_data, data_identity, length_change_note, resolve_plan
 from polarbevdet.engine.schedule import Fp16ScaleSchedule, ema_warmup_steps, resolve_batch
-from polarbevdet.engine.setup import TrainData, amp_setup, build_train_data, build_train_model, config_difference
+from polarbevdet.engine.setup import TrainData, amp_setup, build_train_data, build_train_model
 from polarbevdet.engine.step import StepOptions, TrainingInterrupted, optimizer_step, unwrap
+from polarbevdet.engine.train_state import restore_checkpoint, write_checkpoint
 from polarbevdet.errors import UserError
 
 
@@ -53,6 +51,7 @@ class TrainRequest:
     command: list[str] = field(default_factory=list)
     report: bool = True  # progress bar / log lines on rank 0
     init_from: Path | None = None  # a new run starting from this checkpoint's weights (engine.init_from)
+    eval_spec: Any = None  # engine.periodic_eval.EvalSpec: score checkpoints during training (None: off)
 
 
 @dataclass
@@ -126,6 +125,7 @@ class _Session:
     elapsed_before: float = 0.0
     memories: list = field(default_factory=list)
     init_record: dict[str, Any] | None = None
+    eval_spec: Any = None  # engine.periodic_eval.EvalSpec of the run (None: no evaluation during training)
     scale_schedule: Fp16ScaleSchedule | None = None  # train.fp16_scale=authors with fp16
 
 
@@ -171,11 +171,16 @@ def _build(req: TrainRequest, run: RunDir, ctx: DistContext) -> _Session:
                  peak=peak, total_steps=steps, workers=workers, threads=threads, identity=identity, ckpt=ckpt,
                  memories=[None] * data.stream_groups, init_record=init_record, scale_schedule=scale_schedule)
     if ckpt is not None:
-        s.step, s.elapsed_before, s.memories = _restore(ckpt, model=model, optimizer=optimizer, ema=ema, scaler=scaler,
-                                                        preset=plan.preset, model_cfg=model_cfg, ctx=ctx,
-                                                        groups=data.stream_groups)
+        s.step, s.elapsed_before, s.memories = restore_checkpoint(
+            ckpt, model=model, optimizer=optimizer, ema=ema, scaler=scaler, preset=plan.preset, model_cfg=model_cfg,
+            ctx=ctx, groups=data.stream_groups)
     elif req.resume:
         plan.notes.append(f"--resume: no checkpoint in {run.checkpoints} yet, so the run restarts from step 0")
+    s.eval_spec = req.eval_spec
+    if s.eval_spec is None and (plan.stored or {}).get("eval"):  # --resume keeps the run's evaluation
+        from polarbevdet.engine.periodic_eval import EvalSpec
+
+        s.eval_spec = EvalSpec.from_dict(plan.stored["eval"])
     _check_length(s, req)
     return s
 
@@ -232,10 +237,14 @@ def _start(req: TrainRequest, run: RunDir, ctx: DistContext, s: _Session) -> Non
         }
         if s.init_record is not None:
             doc["init_from"] = s.init_record
+        if s.eval_spec is not None:
+            doc["eval"] = s.eval_spec.to_dict()
         run.write_config(doc)
         return
     doc = dict(s.plan.stored, train=train_config_to_dict(cfg), total_steps=s.total_steps,
                length=run_length_text(cfg, s.total_steps))
+    if s.eval_spec is not None:
+        doc["eval"] = s.eval_spec.to_dict()
     run.record_session(doc, {"resumed_at_step": s.step, "from_checkpoint": None if s.ckpt is None else str(s.ckpt.path),
                              "notes": list(s.plan.notes), "command": req.command,
                              "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
@@ -263,9 +272,24 @@ def _train(req: TrainRequest, run: RunDir, ctx: DistContext, s: _Session) -> Tra
     window = MetricsWindow()
     session_samples, session_time, session_data = 0, 0.0, 0.0
     start_step = s.step
+    evaluator, board, missed = None, None, None
+    if ctx.is_main:
+        from polarbevdet.engine.tensorboard import TensorBoardLog
+
+        board = TensorBoardLog(run.path, enabled=cfg.tensorboard, purge_step=s.step + 1 if s.step else None)
+        if s.eval_spec is not None:
+            from polarbevdet.engine.periodic_eval import PeriodicEvaluator, best_nds_so_far
+
+            records = run.read_metrics()
+            evaluator = PeriodicEvaluator(s.eval_spec, run.path, device=req.device, best=best_nds_so_far(records))
+            if s.ckpt is not None and s.step % s.eval_spec.every == 0 and \
+                    not any(r.get("step") == s.step and "eval/NDS" in r for r in records):
+                missed = (s.ckpt.path, s.step)  # killed between that checkpoint and its evaluation
     t_session = time.perf_counter()
     stopped = "completed"
     last_ckpt = s.ckpt.path if s.ckpt is not None else None
+    if s.eval_spec is not None and ctx.any(missed is not None):
+        _evaluate(evaluator, run, ctx, board, reporter, *(missed or (None, s.step)))
     with StopSignals() as signals:
         loader = data.loader(start_micro=s.step * cfg.accumulate, workers=s.workers,
                              prefetch_factor=cfg.prefetch_factor, seed=cfg.seed)
@@ -307,15 +331,18 @@ def _train(req: TrainRequest, run: RunDir, ctx: DistContext, s: _Session) -> Tra
                                         phase="single-frame" if single else "full")
                     if ctx.is_main:
                         run.append_metrics([rec])
+                        board.log([rec])
                     reporter.log(rec)
                     window = MetricsWindow()
                 reporter.step(s.step, loss=result.total, rate=None if session_time == 0 else
                               session_samples * ctx.world_size / session_time)
                 if s.step % cfg.checkpoint_every == 0 or final:
-                    last_ckpt = _checkpoint(run, ctx, step=s.step, epoch=epoch, accumulate=cfg.accumulate,
-                                            model=s.model, optimizer=s.optimizer, ema=s.ema, scaler=s.scaler,
-                                            memories=s.memories, preset=s.plan.preset, model_cfg=model_cfg,
-                                            train_cfg=cfg, elapsed=elapsed, keep=cfg.keep_checkpoints)
+                    last_ckpt = write_checkpoint(run, ctx, step=s.step, epoch=epoch, accumulate=cfg.accumulate,
+                                                 model=s.model, optimizer=s.optimizer, ema=s.ema, scaler=s.scaler,
+                                                 memories=s.memories, preset=s.plan.preset, model_cfg=model_cfg,
+                                                 train_cfg=cfg, elapsed=elapsed, keep=cfg.keep_checkpoints)
+                    if s.eval_spec is not None and (s.step % s.eval_spec.every == 0 or (final and not interrupted)):
+                        _evaluate(evaluator, run, ctx, board, reporter, last_ckpt, s.step)
                 if interrupted:
                     stopped = f"interrupted ({signals.requested or 'another rank'})"
                     break
@@ -324,6 +351,8 @@ def _train(req: TrainRequest, run: RunDir, ctx: DistContext, s: _Session) -> Tra
                     break
         finally:
             reporter.close()
+            if board is not None:
+                board.close()
             _shut_down(it)  # the workers finish now, even when an exception's traceback still holds the iterator
             # (they ignore SIGTERM, so multiprocessing's exit-time terminate() would not end them), and their
             # peak memory is counted
@@ -346,6 +375,18 @@ def _train(req: TrainRequest, run: RunDir, ctx: DistContext, s: _Session) -> Tra
     return summary
 
 
+def _evaluate(evaluator, run: RunDir, ctx: DistContext, board, reporter, checkpoint: Path, step: int) -> None:
+    """Rank 0 scores the checkpoint just written (engine.periodic_eval); the other ranks wait."""
+    if evaluator is not None:
+        rec = evaluator.score(checkpoint, step)
+        run.append_metrics([rec])
+        board.log([rec])
+        run.write_curves()
+        reporter.message(f"eval at step {step}: NDS {rec['eval/NDS']:.4f}, mAP {rec['eval/mAP']:.4f} "
+                         f"(best NDS {evaluator.best:.4f})")
+    ctx.barrier()
+
+
 def _shut_down(it) -> None:
     """Stop a DataLoader iterator's worker processes (what its `__del__` does when nothing else refers to it)."""
     shutdown = getattr(it, "_shutdown_workers", None)
@@ -366,78 +407,3 @@ def _versions() -> dict[str, str]:
 
     return {"polarbevdet": __version__, "torch": torch.__version__, "numpy": numpy.__version__,
             "python": sys.version.split()[0]}
-
-
-def _checkpoint(run: RunDir, ctx: DistContext, *, step: int, epoch: int, accumulate: int, model, optimizer, ema,
-                scaler, memories: list, preset: str, model_cfg, train_cfg: TrainConfig, elapsed: float,
-                keep: int) -> Path:
-    from polarbevdet.model.config import config_to_json
-
-    path = run.checkpoints / checkpoint_name(step)
-    gathered = _gather_memories(memories, ctx)  # every rank's temporal memories (None for single-frame models)
-    if ctx.is_main:
-        save_checkpoint(path, {
-            "preset": preset, "model_config": config_to_json(model_cfg),
-            "train_config": json.dumps(train_config_to_dict(train_cfg)), "step": step, "epoch": epoch,
-            "micro_batches": step * accumulate, "elapsed_s": elapsed, "world_size": ctx.world_size,
-            "model": unwrap(model).state_dict(), "ema": ema.state_dict() if ema is not None else None,
-            "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict() if scaler is not None else None,
-            "memory": gathered,
-            "rng": capture_rng(),
-        })
-        prune_checkpoints(run.checkpoints, keep=keep)
-        run.write_curves()
-    ctx.barrier()
-    return path
-
-
-def _restore(ckpt: Checkpoint, *, model, optimizer, ema, scaler, preset: str, model_cfg, ctx: DistContext,
-             groups: int) -> tuple[int, float, list]:
-    p = ckpt.payload
-    if p["preset"] != preset:
-        raise UserError(f"{ckpt.path}: a checkpoint of preset '{p['preset']}', this run is '{preset}'")
-    diff = config_difference(ckpt.model_config(), model_cfg)
-    if diff:
-        raise UserError(f"{ckpt.path}: its model config differs from the run's at {diff}")
-    if int(p.get("world_size", 1)) != ctx.world_size:
-        raise UserError(f"{ckpt.path}: written by {p.get('world_size')} process(es); resume with the same number "
-                        f"(got {ctx.world_size}) so that the data order continues exactly")
-    from polarbevdet.model.weights import load_weights
-
-    load_weights(model, p.get("model"), source=str(ckpt.path))
-    try:
-        optimizer.load_state_dict(p["optimizer"])
-        if ema is not None and p.get("ema") is not None:
-            ema.load_state_dict(p["ema"])
-    except (KeyError, RuntimeError, ValueError) as exc:
-        raise UserError(f"{ckpt.path}: its optimiser or EMA state does not fit this model "
-                        f"({str(exc).strip().splitlines()[0]})") from None
-    if scaler is not None and p.get("scaler") is not None:
-        scaler.load_state_dict(p["scaler"])
-    restore_rng(p["rng"])
-    memories: list = [None] * groups
-    if p.get("memory") is not None:
-        from polarbevdet.model.temporal.memory import TemporalMemory
-
-        mine = p["memory"][ctx.rank]
-        states = mine if isinstance(mine, list) else [mine]  # one memory per stream group; a dict: one group
-        if len(states) != groups:
-            raise UserError(f"{ckpt.path}: holds the memories of {len(states)} stream group(s); this run has "
-                            f"train.stream_groups={groups}")
-        memories = [None if s is None else TemporalMemory.from_state_dict(s).to(ctx.device) for s in states]
-    return int(p["step"]), float(p.get("elapsed_s", 0.0)), memories
-
-
-def _gather_memories(memories: list, ctx: DistContext) -> list | None:
-    """[rank 0's memories, rank 1's, ...] on rank 0 (temporal models), else None; a rank's entry is the state dict
-    of its one memory, or with several stream groups the list of their state dicts (None: not started yet)."""
-    cpu = lambda m: None if m is None else {k: v.detach().cpu() for k, v in m.state_dict().items()}  # noqa: E731
-    states = [cpu(m) for m in memories]
-    state = None if all(s is None for s in states) else (states[0] if len(states) == 1 else states)
-    if not ctx.distributed:
-        return None if state is None else [state]
-    import torch.distributed as dist
-
-    gathered: list = [None] * ctx.world_size if ctx.is_main else None
-    dist.gather_object(state, gathered, dst=0)
-    return None if not ctx.is_main or gathered[0] is None else gathered

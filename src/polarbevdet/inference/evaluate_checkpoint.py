@@ -51,6 +51,7 @@ def evaluate_checkpoint(
     workers: int = 1,
     results_name: str = RESULTS_NAME,
     revolve_mode: str = "rig",
+    progress: bool = True,
 ) -> CheckpointEval:
     """Inference of `checkpoint` on `split` into out_dir/results_name, then the metric (not with format_only).
     revolve_step K > 0: the revolving test (`inference.revolve`; `revolve_mode` "rig" or "slots")."""
@@ -66,7 +67,7 @@ def evaluate_checkpoint(
     threads = torch.get_num_threads()
     pred = predict_to_results(model=model, cfg=cfg, records=records, dataroot=dataroot, out_path=out_path,
                               batch_size=batch_size, workers=workers, device=dev, revolve_step=revolve_step,
-                              revolve_mode=revolve_mode)
+                              revolve_mode=revolve_mode, progress=progress)
     torch.set_num_threads(threads)
     result = None
     if not format_only:
