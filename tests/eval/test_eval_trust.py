@@ -108,3 +108,46 @@ def test_an_empty_bins_edge_is_one_line_in_the_commands(capsys):
         code = main(args)
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and "empty edge" in err[0], (args, err)
+
+
+@pytest.mark.parametrize("size", [(0.0, 4.0, 4.0), (2.0, -1.0, 1.5), (2.0, 4.0, 0.0)])  # (NaN: the table schema)
+def test_a_ground_truth_box_of_size_zero_is_one_line_naming_its_token(tmp_path, capsys, size):
+    """Issue 24 (5): the devkit refuses it ("sample_annotation sizes must be >0"); we scored NDS 0 with exit 0."""
+    from metric_tables import Ann, Frame, Scene, write_dataroot
+    from polarbevdet_cli.main import main
+
+    frames = [Frame(boxes=[Ann("vehicle.car", (5.0, 0.0, 1.0), attribute="vehicle.parked"),
+                           Ann("vehicle.car", (15.0, 0.0, 1.0), size=size, attribute="vehicle.parked")])]
+    info = write_dataroot(tmp_path / "root", "v1.0-x", [Scene("scene-x", frames)], splits={"one": ["scene-x"]})
+    token = info["samples"][0]
+    bad = [a for a in json.loads((tmp_path / "root" / "v1.0-x" / "sample_annotation.json").read_text())
+           if a["translation"][0] == 15.0][0]["token"]
+    res = tmp_path / "results.json"
+    res.write_text(json.dumps({"meta": {"use_camera": True}, "results": {token: []}}))
+    code = main(["eval", "--results", str(res), "--dataroot", str(tmp_path / "root"), "--split", "one",
+                 "--out", str(tmp_path / "ev")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and f"sample_annotation {bad}: size" in err[0] and "> 0" in err[0], err
+    assert not (tmp_path / "ev").exists()
+
+
+def test_a_split_file_split_scores_without_passing_the_file_again(trained, tmp_path, capsys):
+    """Issue 24 (5): prepare-data --split-file F, then eval --checkpoint --split S without F: the info file's own
+    scene list is scored, and the report says so."""
+    from polarbevdet_cli.main import main
+
+    split_file = tmp_path / "mine.json"
+    split_file.write_text(json.dumps({"mine": ["synth-0002"]}))
+    infos = tmp_path / "infos"
+    assert main(["prepare-data", "--split-file", str(split_file), "--out", str(infos)]) == 0
+    code, stdout, err = _eval(capsys, "--checkpoint", str(trained), "--infos", str(infos), "--split", "mine",
+                              "--out", str(tmp_path / "ev"))
+    assert code == 0, err
+    assert "scored the 1 scene(s) its info file recorded" in stdout, stdout
+    again, _, err2 = _eval(capsys, "--checkpoint", str(trained), "--infos", str(infos), "--split", "mine",
+                           "--split-file", str(split_file), "--out", str(tmp_path / "ev2"))
+    assert again == 0, err2
+    a = json.loads((tmp_path / "ev" / "metrics_summary.json").read_text())
+    b = json.loads((tmp_path / "ev2" / "metrics_summary.json").read_text())
+    a.pop("eval_time"), b.pop("eval_time")
+    assert a == b

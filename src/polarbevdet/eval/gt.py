@@ -2,7 +2,8 @@
 
 GT boxes come from `polarbevdet.data.annotations.load_annotations` (category mapping, attributes, the
 devkit's velocity rule, table order); here they are flattened into one `BoxArrays` in sample order, with
-`num_pts = num_lidar_pts + num_radar_pts` and score -1, plus the bicycle racks of each sample.
+`num_pts = num_lidar_pts + num_radar_pts` and score -1, plus the bicycle racks of each sample. A GT box with a
+size <= 0 is a one-line error naming its token (the devkit refuses it too).
 
 Ego position: the ego pose of each sample's key-frame LIDAR_TOP `sample_data` (the devkit's
 `sample['data']['LIDAR_TOP']`: of several key-frame records of one channel the last in table order wins).
@@ -41,6 +42,11 @@ def load_ground_truth(tables: NuScenesTables, sample_tokens: Sequence[str]) -> t
         raise ValueError("sample_tokens must be unique")
     a = load_annotations_flat(tables, sample_tokens)
     n = len(a.tokens)
+    bad = ~np.all(np.asarray(a.size_wlh, dtype=np.float64) > 0, axis=1) if n else np.zeros(0, dtype=bool)
+    if bad.any():  # the devkit refuses such GT too ("sample_annotation sizes must be >0"); its scale IoU divides by it
+        i = int(np.flatnonzero(bad)[0])
+        raise UserError(f"sample_annotation {a.tokens[i]}: size {[float(x) for x in a.size_wlh[i]]} (w, l, h): every "
+                        f"size must be > 0 ({int(bad.sum())} such box(es) among the evaluated samples)")
     gt = BoxArrays(
         sample=a.sample,
         label=np.fromiter(map(CLASS_INDEX.__getitem__, a.detection_names), dtype=np.int64, count=n),

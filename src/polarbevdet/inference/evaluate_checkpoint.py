@@ -32,6 +32,31 @@ class CheckpointEval:
     model_config: object | None = None  # the checkpoint's ModelConfig (grid.kind: polar or cartesian)
 
 
+def split_file_of_infos(records, split: str, *, dataroot, version: str, given, folder: Path) -> tuple[object, str | None]:
+    """(the split file to score `split` with, a note): `given`, or, when `split` is neither a predefined nuScenes split
+    nor a name of <version>/splits.json, a file written to `folder` from the scenes the info file recorded for it
+    (prepare-data --split-file F stores them in its meta), so `eval --checkpoint` needs no second --split-file."""
+    import json
+
+    from polarbevdet.data.splits import parse_split_mapping, version_splits_file
+    from polarbevdet.data.tables import read_json_file
+    from polarbevdet.data.splits import OFFICIAL_SPLIT_VERSION_SUFFIX
+
+    if given is not None or split in OFFICIAL_SPLIT_VERSION_SUFFIX:
+        return given, None
+    f = version_splits_file(dataroot, version)
+    if f.is_file() and split in parse_split_mapping(read_json_file(f, "splits file"), str(f)):
+        return None, None
+    meta = getattr(records, "meta", {}) or {}
+    scenes = meta.get("scenes")
+    if meta.get("split") != split or not scenes:
+        return None, None  # the metric's own one-line error names the split and where it looked
+    path = folder / "split_of_infos.json"
+    path.write_text(json.dumps({split: list(scenes)}))
+    return path, (f"split {split!r} is not defined for {version}: scored the {len(scenes)} scene(s) its info file "
+                  f"recorded (prepare-data --split-file); pass --split-file to score another definition")
+
+
 def evaluate_checkpoint(
     *,
     checkpoint,  # a path (file or run directory) or a loaded engine.checkpoint.Checkpoint
@@ -71,8 +96,16 @@ def evaluate_checkpoint(
     torch.set_num_threads(threads)
     result = None
     if not format_only:
-        result = evaluate_results(out_path, dataroot=dataroot, version=version, split=split, split_file=split_file,
-                                  cfg=detection_cfg, distance_bins=distance_bins)
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="polarbev-split.") as tmp:
+            # prepare-data --split-file F wrote this info file; without F here, its own scene list is the split
+            own, note = split_file_of_infos(records, split, dataroot=dataroot, version=version, given=split_file,
+                                            folder=Path(tmp))
+            result = evaluate_results(out_path, dataroot=dataroot, version=version, split=split, split_file=own,
+                                      cfg=detection_cfg, distance_bins=distance_bins)
+        if note:
+            result.warnings.insert(0, note)
         # which weights were scored: metrics_summary.json's meta and the printed table say it
         result.summary.setdefault("meta", {})["checkpoint"] = ckpt.source(ema=use_ema)
     return CheckpointEval(prediction=pred, result=result, checkpoint_path=ckpt.path, preset=ckpt.preset,
