@@ -19,7 +19,7 @@ If the fusion + encoder + head can read velocity from the displacement of an obj
 held-out velocity L1 with history (`loss_vel`) falls well below that of a zero prediction (`zero_vel`, same
 weights) while the `--no-history` twin (history refilled from the current frame: no motion cue) stays at it.
 `--radius-channel` writes the cell-centre radius / r_max into the last input channel (a polar conv does not
-know r, and v_θ = r·dθ/dt needs it). docs/temporal.md gives the measured table.
+know r, and v_θ = r·dθ/dt needs it). docs/results.md §3.3 gives the measured table.
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ Recipes (facts §2 "Optimization", the authors' `r50_704x256_24e.py` / `_60e.py`
 - `tiny-cpu`: what makes the tiny presets learn fast on 2 CPU cores (scripts/learn_synthetic.py): a much
   higher lr with warm-up and a linear tail, batch 4, and for temporal models 4 interleaved stream groups
   (`stream_groups`: at batch 4 one group shows every step of a ten-step window the same 4 scenes, and the
-  temporal model learned detection and velocity far more slowly, docs/temporal.md §5); everything else as the
+  temporal model learned detection and velocity far more slowly, docs/results.md §1.3-1.4); everything else as the
   authors.
 """
 

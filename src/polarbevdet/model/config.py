@@ -290,7 +290,7 @@ def tiny_polar() -> ModelConfig:
 
     The velocity loss x 4 (`head.velocity_weight`; a single-frame model keeps the recipe's x 0.2 on top): at 4800
     steps the temporal twin's held-out mAVE is 1.86, against 2.34 at x 2 and 3.50 for this single-frame preset, at
-    NDS 0.267 vs 0.251 (docs/training.md, fifth section); at half that budget its detection is still behind."""
+    NDS 0.267 vs 0.251 (docs/results.md §1.1); at half that budget its detection is still behind (§1.2)."""
     cfg = ModelConfig(name="tiny-polar")
     cfg.data.image_size = (128, 352)
     cfg.image_encoder = ImageEncoderConfig(arch="tiny", frozen_stages=-1, stem="patch4", channels_last=True)
