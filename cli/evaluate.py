@@ -2,7 +2,8 @@
 
 Thin layer: options -> `polarbevdet.eval.evaluate.evaluate_results` -> report. The library is imported inside
 the command so that start-up stays fast and torch is never imported on this path. The source of the
-detections is one option group (`--results` today); inference from a checkpoint plugs in beside it.
+detections is one of `--results` (a file), `--checkpoint` (PyTorch inference, `evaluate_checkpoint.py`) and
+`--onnx` (an exported graph in ONNX Runtime, `evaluate_onnx.py`).
 `--out` is checked before anything is read and written through `OutputFolder` (docs/architecture.md).
 """
 
@@ -49,7 +50,8 @@ def register(app: typer.Typer) -> None:
     def evaluate(
         results: Optional[str] = typer.Option(
             None, "--results", metavar="FILE",
-            help="nuScenes results JSON ({'meta': ..., 'results': {sample_token: \\[boxes]}}); or use --checkpoint."),
+            help="nuScenes results JSON ({'meta': ..., 'results': {sample_token: \\[boxes]}}); or use --checkpoint / "
+                 "--onnx."),
         dataroot: Optional[str] = typer.Option(
             None, "--dataroot", metavar="DIR",
             help="nuScenes dataroot (holds <version>/). Default: the embedded data_samples/."),
@@ -76,11 +78,18 @@ def register(app: typer.Typer) -> None:
             None, "--checkpoint", metavar="FILE",
             help="instead of --results: a polarbev train checkpoint, or a run directory (its newest checkpoint); "
                  "inference writes DIR/results_nusc.json, then the metric runs on it."),
+        onnx: Optional[str] = typer.Option(
+            None, "--onnx", metavar="FILE",
+            help="instead of --results: the model.onnx of `polarbev export` (export.json beside it), run in ONNX "
+                 "Runtime; inference writes DIR/results_nusc.json, then the metric runs on it."),
         infos: Optional[str] = typer.Option(
-            None, "--infos", metavar="DIR", help="with --checkpoint: prepare-data's folder (infos_<split>.npz)."),
-        batch_size: int = typer.Option(4, "--batch-size", metavar="N", help="with --checkpoint: inference batch."),
+            None, "--infos", metavar="DIR", help="with --checkpoint / --onnx: prepare-data's folder "
+                                                 "(infos_<split>.npz)."),
+        batch_size: Optional[int] = typer.Option(
+            None, "--batch-size", metavar="N", help="with --checkpoint: inference batch (default 4; an ONNX graph's "
+                                                    "batch is fixed at export)."),
         format_only: bool = typer.Option(
-            False, "--format-only", help="with --checkpoint: write results_nusc.json only, no metric."),
+            False, "--format-only", help="with --checkpoint / --onnx: write results_nusc.json only, no metric."),
         no_ema: bool = typer.Option(False, "--no-ema", help="with --checkpoint: the raw weights instead of the EMA."),
         revolve: bool = typer.Option(
             False, "--revolve", help="with --checkpoint: the revolving test: every image is fed at its clockwise "
@@ -108,20 +117,35 @@ def register(app: typer.Typer) -> None:
         from polarbevdet.inference.revolve_options import check_revolve_options
 
         step, mode = check_revolve_options(revolve=revolve, step=revolve_step, mode=revolve_mode)
+        sources = [flag for flag, given in (("--results", results), ("--checkpoint", checkpoint), ("--onnx", onnx))
+                   if given is not None]
+        if len(sources) > 1:
+            raise UserError(f"{' and '.join(sources)}: give one source of detections, not several")
+        if onnx is not None:
+            from polarbevdet_cli.evaluate_onnx import run_onnx_eval
+
+            for flag, used in (("--batch-size", batch_size is not None), ("--no-ema", no_ema), ("--revolve", revolve),
+                               ("--device", device is not None)):
+                if used:
+                    raise UserError(f"{flag} needs --checkpoint (an ONNX graph's batch and weights are fixed at "
+                                    "export; it runs in ONNX Runtime on the CPU)")
+            run_onnx_eval(onnx=onnx, infos=infos, dataroot=dataroot, version=version, split=split,
+                          split_file=split_file, out=out, distance_bins=distance_bins, config=config,
+                          format_only=format_only)
+            return
         if checkpoint is not None:
             from polarbevdet_cli.evaluate_checkpoint import run_checkpoint_eval
 
-            if results is not None:
-                raise UserError("--results and --checkpoint: give one source of detections, not both")
             run_checkpoint_eval(checkpoint=checkpoint, infos=infos, dataroot=dataroot, version=version, split=split,
                                 split_file=split_file, out=out, distance_bins=distance_bins, config=config,
-                                batch_size=batch_size, format_only=format_only, use_ema=not no_ema,
-                                revolve_step=step, revolve_mode=mode, device=device)
+                                batch_size=4 if batch_size is None else batch_size, format_only=format_only,
+                                use_ema=not no_ema, revolve_step=step, revolve_mode=mode, device=device)
             return
         if results is None:
-            raise UserError("--results or --checkpoint: give the nuScenes results JSON to evaluate, or a checkpoint")
+            raise UserError("--results, --checkpoint or --onnx: give the nuScenes results JSON to evaluate, a "
+                            "checkpoint or an exported graph")
         for flag, used in (("--infos", infos is not None), ("--format-only", format_only), ("--no-ema", no_ema),
-                           ("--revolve", revolve)):
+                           ("--revolve", revolve), ("--batch-size", batch_size is not None)):
             if used:
                 raise UserError(f"{flag} needs --checkpoint")
         res = input_file(results, option="--results", what="results file")

@@ -87,7 +87,9 @@ def load_model_for_inference(checkpoint: "str | os.PathLike | Checkpoint", *, de
     return model.to(device).eval(), cfg, ckpt
 
 
-def _batches(dataset, *, batch_size: int, temporal: bool) -> Any:
+def inference_batches(dataset, *, batch_size: int, temporal: bool) -> Any:
+    """The batch sampler of inference: consecutive samples, or (temporal) one scene per slot in time order. Shared
+    with the ONNX Runtime path (`deploy.predict_onnx`)."""
     from polarbevdet.data.samplers import InferenceBatchSampler
 
     if temporal:
@@ -123,7 +125,7 @@ def predict_to_results(
     device = device or next(model.parameters()).device
     dataset = DetectionDataset(records, dataroot=dataroot, cfg=cfg, train=False, with_depth=False)
     temporal = bool(getattr(model, "is_temporal", False))
-    sampler = _batches(dataset, batch_size=batch_size, temporal=temporal)
+    sampler = inference_batches(dataset, batch_size=batch_size, temporal=temporal)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=workers,
                                          pin_memory=device.type == "cuda")
     per_sample: dict[str, list[dict[str, Any]]] = {}

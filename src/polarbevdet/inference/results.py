@@ -32,12 +32,22 @@ __all__ = ["DEFAULT_META", "MOVING_SPEED", "attribute_for", "batch_to_nuscenes",
            "results_document", "write_results"]
 
 
+def _numpy(values: Any, dtype) -> np.ndarray:
+    """A torch tensor (any device, float32 → float64 exactly) or a numpy array as a numpy array of `dtype`."""
+    if hasattr(values, "detach"):
+        values = values.detach().cpu()
+        values = values.double() if dtype == np.float64 else values
+        values = values.numpy()
+    return np.asarray(values).astype(dtype, copy=False)
+
+
 def detections_to_nuscenes(det: Detections, *, sample_token: str, ego_T_bev: np.ndarray,
                            global_T_ego: np.ndarray) -> list[dict[str, Any]]:
-    """One sample's detections (BEV frame) -> list of nuScenes result boxes (global frame)."""
-    boxes = det.boxes.detach().double().cpu().numpy()
-    scores = det.scores.detach().double().cpu().numpy()
-    labels = det.labels.detach().cpu().numpy()
+    """One sample's detections (BEV frame) -> list of nuScenes result boxes (global frame). `det`: the head's
+    `Detections` (torch) or `deploy.decode_numpy.NumpyDetections` (numpy, the ONNX Runtime path)."""
+    boxes = _numpy(det.boxes, np.float64)
+    scores = _numpy(det.scores, np.float64)
+    labels = _numpy(det.labels, np.int64)
     g = transform_boxes(transform_boxes(boxes, ego_T_bev), global_T_ego)  # K, 9 in global
     quats = quat_from_yaw(g[:, 6])
     out = []

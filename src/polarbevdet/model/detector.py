@@ -145,8 +145,7 @@ class BEVDetector(nn.Module):
         timestamps (B,) and sequence starts (B,) are needed by temporal models only."""
         if self.temporal is None and memory is not None:
             raise ValueError("this detector is single-frame (no temporal fusion): it takes no memory")
-        bev = self.bev_preprocess(bev)
-        bev = self._sae(bev, "before_temporal")
+        bev = self.bev_before_temporal(bev)  # B, C, rows, cols
         next_memory = None
         if self.temporal is not None:
             if global_T_bev is None or timestamps is None:
@@ -154,9 +153,18 @@ class BEVDetector(nn.Module):
             bev, next_memory = self.temporal(bev, global_T_bev=global_T_bev, timestamps=timestamps,
                                              sequence_start=sequence_start, memory=memory,
                                              use_history=use_history)  # B, C', rows, cols
+        return self.bev_after_temporal(bev), next_memory
+
+    def bev_before_temporal(self, bev: torch.Tensor) -> torch.Tensor:
+        """The part of `bev_stages` before the temporal fusion: pre-processing, SAE "before_temporal"."""
+        return self._sae(self.bev_preprocess(bev), "before_temporal")
+
+    def bev_after_temporal(self, bev: torch.Tensor) -> torch.Tensor:
+        """The part of `bev_stages` after the temporal fusion: SAE "before_bev_encoder", the BEV encoder, SAE
+        "after_bev_encoder" -> (B, C_bev, rows, cols). (`deploy.graph` runs the fusion between the two halves.)"""
         bev = self._sae(bev, "before_bev_encoder")
         bev = self.bev_encoder(bev)  # B, C_bev, rows, cols
-        return self._sae(bev, "after_bev_encoder"), next_memory
+        return self._sae(bev, "after_bev_encoder")
 
     def forward(self, batch: Batch, *, memory: TemporalMemory | None = None,
                 use_history: bool = True) -> DetectorOutput:

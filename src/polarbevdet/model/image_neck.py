@@ -54,7 +54,7 @@ class SecondFPNNeck(nn.Module):
 
     def forward(self, levels: Sequence[torch.Tensor]) -> torch.Tensor:
         outs = [branch(x) for branch, x in zip(self.branches, levels)]  # L x (B, c, H/16, W/16)
-        sizes = {tuple(o.shape[-2:]) for o in outs}
+        sizes = {tuple(int(s) for s in o.shape[-2:]) for o in outs}  # ints: a traced shape holds tensors
         if len(sizes) != 1:
             raise ValueError(f"image neck levels disagree in size {sorted(sizes)}: input sides must be multiples of 32")
         return torch.cat(outs, dim=1)  # B, L*c, H/16, W/16

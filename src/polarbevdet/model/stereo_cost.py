@@ -63,7 +63,7 @@ def stereo_projection(cur: CameraGeometry, cur_global_T_bev: torch.Tensor, prev:
 def stride_pixels(image_size: tuple[int, int], stride_size: tuple[int, int], *,
                   device: torch.device | str | None = None) -> torch.Tensor:
     """(H_s·W_s, 3) float64 homogeneous augmented-image pixels (u, v, 1) of the stride-s cell centres, row-major."""
-    (h, w), (hs, ws) = image_size, stride_size
+    (h, w), (hs, ws) = image_size, (int(stride_size[0]), int(stride_size[1]))  # ints, also from a traced shape
     u = (torch.arange(ws, dtype=torch.float64, device=device) + 0.5) * (w / ws) - 0.5  # W_s
     v = (torch.arange(hs, dtype=torch.float64, device=device) + 0.5) * (h / hs) - 0.5  # H_s
     vv, uu = torch.meshgrid(v, u, indexing="ij")  # H_s, W_s

@@ -1,6 +1,10 @@
 """Decoding the centre head's maps into BEV boxes (official_implementation_facts §5 "Decoding").
 
-1. sigmoid heatmap, top-k over classes × cells (no max-pool suppression, as the authors);
+1. top-k over classes × cells of the heatmap (no max-pool suppression, as the authors), ranked by the logits
+   (the sigmoid is monotone, so this is the authors' ranking by score, but it does not depend on how a sigmoid
+   implementation rounds); equal logits by ascending flat index (class-major), a defined order where `torch.topk`
+   leaves it open (empty BEV regions give exactly equal logits): the numpy decoder of `deploy.decode_numpy` and
+   every device keep the same boxes; scores = sigmoid of the chosen logits;
 2. gather the regression maps at the k cells and invert the box parameterisation (`BoxCoder.decode`);
 3. keep score > threshold and centres inside `post_center_range` (x/y/z min, max);
 4. rotated BEV scale-NMS (`polarbevdet.model.heads.nms`).
@@ -48,13 +52,31 @@ def gather_cells(maps: Tensor, index: Tensor) -> Tensor:
     return torch.gather(flat, 2, index[:, None, :].expand(b, c, index.shape[1])).transpose(1, 2)
 
 
+def top_k_by_index(flat: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """(B, M) -> (values, indices) (B, k) of the k largest values by descending value, equal values by ascending
+    index: which of several values equal to the k-th are taken, and the order of equal values, are defined (a stable
+    sort of the candidates `torch.topk` finds; the result of a full stable sort, at the cost of top-k)."""
+    values, idx = flat.topk(k, dim=1)  # B, k
+    rows = []
+    for i in range(flat.shape[0]):
+        cand = torch.nonzero(flat[i] >= values[i, -1]).squeeze(1)  # ascending index, ties at the k-th included
+        if cand.numel() < k:  # NaN scores (topk counts them as the largest): keep topk's answer
+            rows.append(idx[i])
+            continue
+        order = torch.sort(flat[i, cand], descending=True, stable=True).indices[:k]
+        rows.append(cand[order])
+    idx = torch.stack(rows) if rows else idx
+    return flat.gather(1, idx), idx
+
+
 def decode_maps(preds: dict[str, Tensor], coder: BoxCoder, cfg: DecodeConfig) -> list[Detections]:
     """Head outputs (heatmap logits and regression maps, (B, ·, rows, cols)) -> per-sample Detections."""
-    heat = torch.sigmoid(preds["heatmap"].float())  # B, K, R, W
-    b, k, rows, cols = heat.shape
+    logits = preds["heatmap"].float()  # B, K, R, W
+    b, k, rows, cols = logits.shape
     cells = rows * cols
     top = min(cfg.top_k, k * cells)
-    scores, idx = heat.reshape(b, -1).topk(top, dim=1)  # B, top
+    top_logits, idx = top_k_by_index(logits.reshape(b, -1), top)  # B, top
+    scores = torch.sigmoid(top_logits)  # B, top
     labels = torch.div(idx, cells, rounding_mode="floor")  # B, top
     cell = idx - labels * cells
     row = torch.div(cell, cols, rounding_mode="floor")

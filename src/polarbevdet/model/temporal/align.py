@@ -65,17 +65,19 @@ def transform_xy(prev_T_cur: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
     return xy.to(torch.float64) @ lin.transpose(-1, -2) + t.unsqueeze(-2)  # ..., P, 2
 
 
-def sample_coords(grid: BEVGrid, prev_T_cur: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def sample_coords(grid: BEVGrid, prev_T_cur: torch.Tensor, *,
+                  to_polar=cartesian_to_polar) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """For every current cell centre, its fractional (u = column, v = row) in the previous map and `inside`.
 
     prev_T_cur (B, 4, 4) -> u, v (B, rows, cols) float64 (integer = a cell centre), inside (B, rows, cols) bool.
+    `to_polar`: xy -> (θ, r) in float64 (the ONNX export passes `deploy.graph_ops.to_polar`).
     """
     b = prev_T_cur.shape[0]
     rows, cols = grid.shape
     centres = cell_centres(grid, torch.float64, prev_T_cur.device).reshape(1, rows * cols, 2)  # 1, R·C, 2
     xy = transform_xy(prev_T_cur, centres)  # B, R·C, 2  in the previous BEV frame
     if isinstance(grid, PolarGrid):
-        theta, r = cartesian_to_polar(xy)  # B, R·C each; θ ∈ [-π, π)
+        theta, r = to_polar(xy)  # B, R·C each; θ ∈ [-π, π)
         bin_u = (theta + math.pi) / grid.azimuth_step  # ∈ [0, N_θ]
         bin_v = (r - grid.r_min) / grid.radius_step
         inside = (bin_v >= 0) & (bin_v < grid.n_radius)  # r ∈ [r_min, r_max); every θ is inside

@@ -115,6 +115,21 @@ class TemporalFusion(nn.Module):
             return self._fuse(to_float32(bev), global_T_bev=global_T_bev, timestamps=timestamps,
                               sequence_start=sequence_start, memory=memory, use_history=use_history)
 
+    def fuse_frames(self, bev: torch.Tensor, aligned: torch.Tensor, timestamps: torch.Tensor,
+                    history_timestamps: torch.Tensor) -> torch.Tensor:
+        """The current map (B, C, rows, cols) and the aligned history (B, T, C, rows, cols), with the current
+        timestamps (B,) and the history's (B, T) µs -> the fused map (B, C', rows, cols): time channel, per-frame
+        1x1 conv, concatenation, fusing 1x1 conv (the module docstring)."""
+        b, _, rows, cols = bev.shape
+        now = timestamps.to(device=history_timestamps.device, dtype=torch.int64).view(b, 1)  # B, 1
+        dt = (now - history_timestamps).to(torch.float64) * 1e-6  # B, T  seconds
+        times = torch.cat([torch.zeros_like(dt[:, :1]), dt], dim=1) * self.time_scale  # B, T + 1
+        frames = torch.cat([bev.unsqueeze(1), aligned], dim=1)  # B, T + 1, C, rows, cols
+        time_channel = times.to(bev.dtype).view(b, -1, 1, 1, 1).expand(-1, -1, 1, rows, cols)  # B, T + 1, 1, rows, cols
+        x = torch.cat([frames, time_channel], dim=2).flatten(0, 1)  # B·(T + 1), C + 1, rows, cols
+        x = self.frame_conv(x)  # B·(T + 1), C_f, rows, cols
+        return self.fuse_conv(x.reshape(b, -1, rows, cols))  # B, C', rows, cols
+
     def _fuse(self, bev: torch.Tensor, *, global_T_bev: torch.Tensor, timestamps: torch.Tensor,
               sequence_start: torch.Tensor | None, memory: TemporalMemory | None,
               use_history: bool) -> tuple[torch.Tensor, TemporalMemory]:
@@ -124,14 +139,7 @@ class TemporalFusion(nn.Module):
         memory = self.start(bev, global_T_bev=global_T_bev, timestamps=timestamps, sequence_start=sequence_start,
                             memory=memory, use_history=use_history)
         aligned = self.align_history(memory, global_T_bev).to(bev.dtype)  # B, T, C, rows, cols
-        now = timestamps.to(device=memory.device, dtype=torch.int64).view(b, 1)  # B, 1
-        dt = (now - memory.timestamps).to(torch.float64) * 1e-6  # B, T  seconds
-        times = torch.cat([torch.zeros_like(dt[:, :1]), dt], dim=1) * self.time_scale  # B, T + 1
-        frames = torch.cat([bev.unsqueeze(1), aligned], dim=1)  # B, T + 1, C, rows, cols
-        time_channel = times.to(bev.dtype).view(b, -1, 1, 1, 1).expand(-1, -1, 1, rows, cols)  # B, T + 1, 1, rows, cols
-        x = torch.cat([frames, time_channel], dim=2).flatten(0, 1)  # B·(T + 1), C + 1, rows, cols
-        x = self.frame_conv(x)  # B·(T + 1), C_f, rows, cols
-        fused = self.fuse_conv(x.reshape(b, -1, rows, cols))  # B, C', rows, cols
+        fused = self.fuse_frames(bev, aligned, timestamps, memory.timestamps)  # B, C', rows, cols
         recursive = aligned if self.align_mode == "recursive" else None
         next_memory = memory.push(bev, global_T_bev, timestamps, aligned_history=recursive)
         return fused, next_memory
