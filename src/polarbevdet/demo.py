@@ -98,7 +98,7 @@ def run_demo(*, out: str | os.PathLike, preset: str = "tiny-polar", minutes: flo
                                run_dir=stage / "run", max_minutes=minutes, device=device, report=report,
                                command=["polarbev", "demo"])
         request = size_to_minutes(request, minutes, message=say)
-        every = max(1, request.train_cfg.max_steps // EVALUATIONS)
+        every = max(1, -(-request.train_cfg.max_steps // EVALUATIONS))  # ceil: the last evaluation is the end's
         request = dataclasses.replace(request, train_cfg=dataclasses.replace(request.train_cfg, checkpoint_every=every),
                                       eval_spec=dataclasses.replace(spec, every=every))
         summary = run_training(request)
