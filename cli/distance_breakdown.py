@@ -56,7 +56,7 @@ def register(app: typer.Typer) -> None:
         from polarbevdet.analysis.plots import distance_figure, save_png
         from polarbevdet.analysis.report import print_breakdown, write_csv
         from polarbevdet.analysis.sources import SplitRun, plan_sources
-        from polarbevdet.data.dataroot import default_dataroot, detect_version
+        from polarbevdet.data.nuscenes.dataroot import default_dataroot, detect_version
         from polarbevdet.errors import UserError
         from polarbevdet.utils.outdir import OutputFolder
 

@@ -104,7 +104,7 @@ def register(app: typer.Typer) -> None:
                                                                                       "cuda or cuda:N."),
     ) -> None:
         """Evaluate detections on a nuScenes split: NDS, mAP, mATE/mASE/mAOE/mAVE/mAAE, per-class AP."""
-        from polarbevdet.data.dataroot import resolve_dataroot
+        from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
         from polarbevdet.errors import UserError
         from polarbevdet.eval.config import DetectionConfig
         from polarbevdet.eval.distance import parse_distance_bins

@@ -15,7 +15,7 @@ def run_checkpoint_eval(*, checkpoint: str, infos: str | None, dataroot: str | N
                         split: str, split_file: str | None, out: str, distance_bins: str | None,
                         config: str | None, batch_size: int, format_only: bool, use_ema: bool, revolve_step: int,
                         device: str | None, revolve_mode: str = "rig") -> None:
-    from polarbevdet.data.dataroot import resolve_dataroot
+    from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
     from polarbevdet.engine.checkpoint import resolve_checkpoint
     from polarbevdet.engine.distributed import resolve_device
     from polarbevdet.eval.config import DetectionConfig

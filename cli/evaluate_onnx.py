@@ -15,7 +15,7 @@ from polarbevdet.errors import UserError
 def run_onnx_eval(*, onnx: str, infos: str | None, dataroot: str | None, version: str | None, split: str,
                   split_file: str | None, out: str, distance_bins: str | None, config: str | None,
                   format_only: bool) -> None:
-    from polarbevdet.data.dataroot import resolve_dataroot
+    from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
     from polarbevdet.deploy.extra import require
     from polarbevdet.deploy.predict_onnx import evaluate_onnx
     from polarbevdet.deploy.spec import read_spec

@@ -44,7 +44,7 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
         from rich.table import Table
 
-        from polarbevdet.data.dataroot import resolve_dataroot
+        from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
         from polarbevdet.deploy.export import check_export_options, export_checkpoint
         from polarbevdet.deploy.extra import require
         from polarbevdet.engine.checkpoint import resolve_checkpoint
@@ -62,7 +62,7 @@ def register(app: typer.Typer) -> None:
         folder = OutputFolder(out, command="export", inputs=[ckpt_path])
         records = root = info_file = None
         if infos is not None:
-            from polarbevdet.data.infos import load_infos
+            from polarbevdet.data.infofiles.infos import load_infos
             from polarbevdet.inference.predict import resolve_split_infos
 
             if dataroot is not None and not dataroot.strip():

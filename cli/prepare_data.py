@@ -1,4 +1,4 @@
-"""`polarbev prepare-data` (alias `prepare`): nuScenes tables -> versioned info files + summary (polarbevdet.data.prepare)."""
+"""`polarbev prepare-data` (alias `prepare`): nuScenes tables -> versioned info files + summary (polarbevdet.data.infofiles.prepare)."""
 
 from __future__ import annotations
 
@@ -31,8 +31,8 @@ def register(app: typer.Typer) -> None:
         """Convert a nuScenes dataroot into one info file per split and print the per-class summary."""
         from rich.console import Console
 
-        from polarbevdet.data.dataroot import resolve_dataroot
-        from polarbevdet.data.prepare import prepare_data as run, summary_table
+        from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
+        from polarbevdet.data.infofiles.prepare import prepare_data as run, summary_table
         from polarbevdet.errors import UserError
         from polarbevdet.utils.outdir import check_out_dir
         from polarbevdet_cli.common import input_file

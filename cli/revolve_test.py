@@ -47,7 +47,7 @@ def register(app: typer.Typer) -> None:
         from polarbevdet.analysis.revolve_test import revolve_test as run_test
         from polarbevdet.analysis.report import write_csv
         from polarbevdet.analysis.sources import SplitRun, plan_sources
-        from polarbevdet.data.dataroot import resolve_dataroot
+        from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
         from polarbevdet.errors import UserError
         from polarbevdet.inference.revolve_options import check_revolve_options
         from polarbevdet.utils.outdir import OutputFolder

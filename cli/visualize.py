@@ -57,7 +57,7 @@ def register(app: typer.Typer) -> None:
         from polarbevdet.analysis.report import print_visualized, write_csv
         from polarbevdet.analysis.scene_view import load_views, select_records
         from polarbevdet.analysis.visualize import overlay_grid, render_views
-        from polarbevdet.data.dataroot import default_dataroot, detect_version
+        from polarbevdet.data.nuscenes.dataroot import default_dataroot, detect_version
         from polarbevdet.errors import UserError
         from polarbevdet.utils.outdir import OutputFolder
 

@@ -183,8 +183,8 @@ def write_val_dataroot(root: Path, scenes: list[str], samples_per_scene: list[in
 # -- predictions ---------------------------------------------------------------------------------------------
 def make_predictions(dataroot: Path, version: str, split: str, min_preds: int, max_preds: int, seed: int) -> dict:
     sys.path.insert(0, str(REPO / "src"))
-    from polarbevdet.data.annotations import load_annotations
-    from polarbevdet.data.tables import NuScenesTables
+    from polarbevdet.data.nuscenes.annotations import load_annotations
+    from polarbevdet.data.nuscenes.tables import NuScenesTables
     from polarbevdet.eval.gt import lidar_ego_translations
     from polarbevdet.eval.split import select_split
 

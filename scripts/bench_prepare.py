@@ -200,8 +200,8 @@ def make_dataroot(root: Path, generator: str, n_scenes: int, n_samples: int) -> 
 OURS = r"""
 import json, resource, sys, time
 w0, c0 = time.perf_counter(), time.process_time()
-import polarbevdet.data.prepare as P
-import polarbevdet.data.annotation_columns as AC
+import polarbevdet.data.infofiles.prepare as P
+import polarbevdet.data.nuscenes.fast.annotation_columns as AC
 w1, c1 = time.perf_counter(), time.process_time()
 phases = {}
 def timed(owner, name, label):
@@ -230,14 +230,14 @@ print(json.dumps({"import_s": w1 - w0, "seconds": w2 - w1, "cpu_s": c2 - c1 + ki
 """
 PARSE = r"""
 import json, sys, time
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.nuscenes.tables import NuScenesTables
 w, c = time.perf_counter(), time.process_time()
 NuScenesTables(sys.argv[1], sys.argv[2]).load()
 print(json.dumps({"seconds": time.perf_counter() - w, "cpu_s": time.process_time() - c}))
 """
 LOAD = r"""
 import json, resource, sys, time
-from polarbevdet.data.infos import load_infos
+from polarbevdet.data.infofiles.infos import load_infos
 t0 = time.perf_counter()
 infos = load_infos(sys.argv[1])
 t1 = time.perf_counter()

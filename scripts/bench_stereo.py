@@ -20,10 +20,10 @@ import time
 
 import torch
 
-from polarbevdet.data.dataset import DetectionDataset, SampleKey, collate
-from polarbevdet.data.dataroot import default_dataroot, detect_version
-from polarbevdet.data.samples import load_samples
-from polarbevdet.data.sequence_sampler import find_sequences
+from polarbevdet.data.loading.dataset import DetectionDataset, SampleKey, collate
+from polarbevdet.data.nuscenes.dataroot import default_dataroot, detect_version
+from polarbevdet.data.nuscenes.samples import load_samples
+from polarbevdet.data.loading.sequence_sampler import find_sequences
 from polarbevdet.model.config import apply_overrides, get_preset
 from polarbevdet.model.detector import build_model
 from polarbevdet.model.frustum import reference_rig_geometry

@@ -58,8 +58,8 @@ def environment(device: torch.device) -> dict[str, Any]:
 
 
 def _infos(tmp: Path) -> Path:
-    from polarbevdet.data.prepare import prepare_data
-    from polarbevdet.data.dataroot import default_dataroot, detect_version
+    from polarbevdet.data.infofiles.prepare import prepare_data
+    from polarbevdet.data.nuscenes.dataroot import default_dataroot, detect_version
 
     root = default_dataroot()
     out = tmp / "infos"
@@ -68,9 +68,9 @@ def _infos(tmp: Path) -> Path:
 
 
 def _model_and_batch(preset: str, batch: int, infos: Path, device: torch.device, *, quick: bool, train: bool):
-    from polarbevdet.data.dataroot import default_dataroot
-    from polarbevdet.data.dataset import DetectionDataset, SampleKey, collate
-    from polarbevdet.data.infos import load_infos
+    from polarbevdet.data.nuscenes.dataroot import default_dataroot
+    from polarbevdet.data.loading.dataset import DetectionDataset, SampleKey, collate
+    from polarbevdet.data.infofiles.infos import load_infos
     from polarbevdet.model.config import apply_overrides, get_preset
     from polarbevdet.model.detector import build_model
 
@@ -180,7 +180,7 @@ def pooling(preset: str, infos: Path, device: torch.device, *, quick: bool, repe
 
 
 def learning(preset: str, infos: Path, device: torch.device, *, steps: int, quick: bool, tmp: Path) -> dict[str, Any]:
-    from polarbevdet.data.dataroot import default_dataroot
+    from polarbevdet.data.nuscenes.dataroot import default_dataroot
     from polarbevdet.engine.config import apply_train_overrides, default_recipe, get_recipe
     from polarbevdet.engine.loop import TrainRequest, run_training
     from polarbevdet.model.config import apply_overrides, get_preset

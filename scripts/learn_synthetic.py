@@ -59,7 +59,7 @@ def polarbev(*args: str, log: Path | None = None) -> None:
 
 # ----------------------------------------------------------------------------------------------- worlds
 def load_infos(path: Path):
-    from polarbevdet.data.infos import load_infos as load
+    from polarbevdet.data.infofiles.infos import load_infos as load
 
     return load(path)
 
@@ -193,8 +193,8 @@ def throughput(preset: str, overrides: list[str], world, *, steps: int = 12) -> 
     """samples/s of a pure compute step on one fixed batch (engine threads) and of a plain torch loop."""
     code = f"""
 import json, time, torch
-from polarbevdet.data.dataset import DetectionDataset, collate
-from polarbevdet.data.infos import load_infos
+from polarbevdet.data.loading.dataset import DetectionDataset, collate
+from polarbevdet.data.infofiles.infos import load_infos
 from polarbevdet.engine.config import default_recipe, get_recipe
 from polarbevdet.engine.resources import resolve_workers_threads
 from polarbevdet.model.config import apply_overrides, get_preset

@@ -32,11 +32,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from polarbevdet.data.augment import sample_bda
-from polarbevdet.data.dataset import SampleKey, bev_frame
-from polarbevdet.data.records import SampleRecord
-from polarbevdet.data.samples import load_samples
-from polarbevdet.data.sequence_sampler import SequenceBatchSampler, training_batches
+from polarbevdet.data.loading.augment import sample_bda
+from polarbevdet.data.loading.dataset import SampleKey, bev_frame
+from polarbevdet.data.infofiles.records import SampleRecord
+from polarbevdet.data.nuscenes.samples import load_samples
+from polarbevdet.data.loading.sequence_sampler import SequenceBatchSampler, training_batches
 from polarbevdet.engine.config import get_recipe
 from polarbevdet.errors import UserError
 from polarbevdet.model.config import apply_overrides, get_preset

@@ -49,7 +49,7 @@ def check_demo_preset(preset: str, model_cfg) -> None:
 
 def _split_file(root: Path, version: str, name: str, path: Path) -> Path:
     """A split file holding every scene of `root` under `name`."""
-    from polarbevdet.data.tables import read_json_file
+    from polarbevdet.data.nuscenes.tables import read_json_file
 
     scenes = [s["name"] for s in read_json_file(root / version / "scene.json", "scene table")]
     path.write_text(json.dumps({name: scenes}) + "\n")
@@ -59,8 +59,8 @@ def _split_file(root: Path, version: str, name: str, path: Path) -> Path:
 def run_demo(*, out: str | os.PathLike, preset: str = "tiny-polar", minutes: float = 6.0, device: str | None = None,
              dataroot: str | os.PathLike | None = None, report: bool = True, keep_world: bool = False,
              world: dict[str, Any] | None = None) -> dict[str, Any]:
-    from polarbevdet.data.dataroot import default_dataroot, detect_version
-    from polarbevdet.data.prepare import prepare_data
+    from polarbevdet.data.nuscenes.dataroot import default_dataroot, detect_version
+    from polarbevdet.data.infofiles.prepare import prepare_data
     from polarbevdet.engine.budget import size_to_minutes
     from polarbevdet.engine.config import default_recipe, get_recipe
     from polarbevdet.engine.loop import TrainRequest, run_training
@@ -132,8 +132,8 @@ def _draw_heldout_frame(stage: Path, root: Path, version: str, ev, *, device: st
     from polarbevdet.analysis.plots import save_png
     from polarbevdet.analysis.scene_view import load_views
     from polarbevdet.analysis.visualize import overlay_grid, render_sample
-    from polarbevdet.data.infos import load_infos
-    from polarbevdet.data.tables import NuScenesTables
+    from polarbevdet.data.infofiles.infos import load_infos
+    from polarbevdet.data.nuscenes.tables import NuScenesTables
 
     records = list(load_infos(stage / "infos" / f"infos_{HELDOUT_SPLIT}.npz"))
     best = max(records, key=lambda r: int((r.gt.num_points > 0).sum()))

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from conftest import DATA_SAMPLES
-from polarbevdet.data.infos import load_infos
+from polarbevdet.data.infofiles.infos import load_infos
 from polarbevdet_cli.main import main
 from tiny_checkpoints import tiny_checkpoint
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from metric_tables import Ann, Frame, Scene, write_dataroot
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.nuscenes.tables import NuScenesTables
 from polarbevdet.utils.outdir import MARKER
 from polarbevdet_cli.main import main
 
@@ -185,7 +185,7 @@ def test_bad_out_is_refused_before_any_slow_work(command, case, evalroot, real_a
 
 # -- interrupted or failed writes keep the earlier output -----------------------------------------------------
 def test_prepare_interrupted_while_writing_keeps_the_old_output(real_a, tmp_path, monkeypatch, capsys):
-    import polarbevdet.data.prepare as prep
+    import polarbevdet.data.infofiles.prepare as prep
 
     out = tmp_path / "infos"
     assert run(capsys, ["prepare-data", "--dataroot", str(real_a), "--out", str(out)])[0] == 0

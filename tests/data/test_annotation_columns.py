@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from conftest import DATA_SAMPLES, REPO
-from polarbevdet.data.annotation_columns import annotation_columns
-from polarbevdet.data.annotations import load_annotations_flat
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.nuscenes.fast.annotation_columns import annotation_columns
+from polarbevdet.data.nuscenes.annotations import load_annotations_flat
+from polarbevdet.data.nuscenes.tables import NuScenesTables
 
 pytest.importorskip("msgspec")
 
@@ -55,8 +55,8 @@ def test_fast_path_refuses_malformed_tables(tmp_path, realgt_minival):
 def test_forked_prepare_writes_the_same_files(tmp_path, realgt_minival):
     """prepare-data forks a child for sample_annotation when torch is not imported (as in the CLI); with small
     chunks both processes decode some of them. The general path (no fast path at all) writes the same files."""
-    code = ("import sys; import polarbevdet.data.annotation_columns as ac; ac.CHUNK_BYTES = 200_000; "
-            "from polarbevdet.data.prepare import prepare_data; "
+    code = ("import sys; import polarbevdet.data.nuscenes.fast.annotation_columns as ac; ac.CHUNK_BYTES = 200_000; "
+            "from polarbevdet.data.infofiles.prepare import prepare_data; "
             "general = sys.argv[3] == 'general'; ac.decode_part = (lambda *a, **k: None) if general else ac.decode_part; "
             "prepare_data(sys.argv[1], 'v1.0-mini', sys.argv[2], splits='mini_val', tables_only=True); "
             "assert 'torch' not in sys.modules")
@@ -145,8 +145,8 @@ def test_the_childs_first_task(realgt_minival, mode):
     code = f"""
 import sys
 import numpy as np
-import polarbevdet.data.annotation_columns as ac
-from polarbevdet.data.key_frames import ego_pose_columns
+import polarbevdet.data.nuscenes.fast.annotation_columns as ac
+from polarbevdet.data.nuscenes.fast.key_frames import ego_pose_columns
 ac.CHUNK_BYTES = 200_000
 root, mode = sys.argv[1], {mode!r}
 table_dir = root + "/v1.0-mini"

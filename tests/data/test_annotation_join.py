@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from polarbevdet.data.annotation_join import KeyIndex, hex_tokens
-from polarbevdet.data.table_text import hex_keys
+from polarbevdet.data.nuscenes.fast.annotation_join import KeyIndex, hex_tokens
+from polarbevdet.data.nuscenes.fast.table_text import hex_keys
 
 
 def test_hex_keys_are_one_to_one_and_ordered():

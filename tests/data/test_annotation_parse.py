@@ -10,8 +10,8 @@ import random
 import numpy as np
 import pytest
 
-from polarbevdet.data.annotation_parse import decode_part
-from polarbevdet.data.table_text import RECORDS_PER_DECODE, chunk, chunk_bounds, hex_keys
+from polarbevdet.data.nuscenes.fast.annotation_parse import decode_part
+from polarbevdet.data.nuscenes.fast.table_text import RECORDS_PER_DECODE, chunk, chunk_bounds, hex_keys
 
 pytest.importorskip("msgspec")
 

@@ -1,4 +1,4 @@
-"""The one attribute-from-motion rule (data/attributes.py), used by the results export and the synthetic GT."""
+"""The one attribute-from-motion rule (data/nuscenes/attributes.py), used by the results export and the synthetic GT."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from polarbevdet.data.attributes import MOVING_SPEED, attribute_for, attribute_of
+from polarbevdet.data.nuscenes.attributes import MOVING_SPEED, attribute_for, attribute_of
 from polarbevdet.data.classes import ATTRIBUTE_SET, DETECTION_CLASSES
 
 TABLE = {  # class: (moving, still) when only the speed is known

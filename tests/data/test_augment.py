@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from polarbevdet.data.augment import (
+from polarbevdet.data.loading.augment import (
     BDAParams,
     ImageAug,
     bda_matrix,
@@ -20,10 +20,10 @@ from polarbevdet.data.augment import (
     transform_boxes,
     warp_image,
 )
-from polarbevdet.data.batch import CameraGeometry
-from polarbevdet.data.depth_target import lidar_to_camera, project_points
-from polarbevdet.data.samples import load_samples
-from polarbevdet.data.sensor_io import read_image_rgb, read_lidar_points
+from polarbevdet.data.loading.batch import CameraGeometry
+from polarbevdet.data.loading.depth_target import lidar_to_camera, project_points
+from polarbevdet.data.nuscenes.samples import load_samples
+from polarbevdet.data.loading.sensor_io import read_image_rgb, read_lidar_points
 from polarbevdet.geometry.transforms import box_corners, transform_points
 from polarbevdet.model.config import AugmentConfig
 from polarbevdet.model.frustum import bev_to_pixels, frustum_to_bev

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from polarbevdet.data.augment import BDAParams, image_aug_matrix, sample_image_aug, transform_boxes, warp_image
-from polarbevdet.data.dataset import DetectionDataset, bev_frame, collate, depth_target_range, gt_boxes_ego
-from polarbevdet.data.depth_target import depth_map, lidar_to_camera
-from polarbevdet.data.samples import load_samples
-from polarbevdet.data.sensor_io import read_image_rgb, read_lidar_points
+from polarbevdet.data.loading.augment import BDAParams, image_aug_matrix, sample_image_aug, transform_boxes, warp_image
+from polarbevdet.data.loading.dataset import DetectionDataset, bev_frame, collate, depth_target_range, gt_boxes_ego
+from polarbevdet.data.loading.depth_target import depth_map, lidar_to_camera
+from polarbevdet.data.nuscenes.samples import load_samples
+from polarbevdet.data.loading.sensor_io import read_image_rgb, read_lidar_points
 from polarbevdet.errors import UserError
 from polarbevdet.geometry.transforms import transform_points
 from polarbevdet.model.config import apply_overrides, get_preset

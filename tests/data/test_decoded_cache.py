@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-import polarbevdet.data.dataset as dataset_module
-from polarbevdet.data.dataset import DetectionDataset
-from polarbevdet.data.decoded_cache import DecodedCache
-from polarbevdet.data.samples import load_samples
+import polarbevdet.data.loading.dataset as dataset_module
+from polarbevdet.data.loading.dataset import DetectionDataset
+from polarbevdet.data.loading.decoded_cache import DecodedCache
+from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.engine.resources import resolve_workers_threads
 from polarbevdet.errors import UserError
 from polarbevdet.model.config import apply_overrides, get_preset

@@ -18,9 +18,9 @@ import pytest
 from conftest import DEVKIT_SCRIPTS
 
 from polarbevdet.data.classes import DETECTION_CLASSES
-from polarbevdet.data.prepare import count_boxes, prepare_data
-from polarbevdet.data.samples import load_samples
-from polarbevdet.data.sensor_io import read_lidar_points
+from polarbevdet.data.infofiles.prepare import count_boxes, prepare_data
+from polarbevdet.data.nuscenes.samples import load_samples
+from polarbevdet.data.loading.sensor_io import read_lidar_points
 from polarbevdet.geometry.transforms import invert_transform, project_to_image, transform_points, wrap_angle
 
 pytestmark = pytest.mark.devkit

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from conftest import DATA_SAMPLES
-from polarbevdet.data.key_frames import KeyFrameTables
-from polarbevdet.data.samples import sample_arrays
-from polarbevdet.data.selection import select_samples
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.nuscenes.fast.key_frames import KeyFrameTables
+from polarbevdet.data.nuscenes.samples import sample_arrays
+from polarbevdet.data.nuscenes.selection import select_samples
+from polarbevdet.data.nuscenes.tables import NuScenesTables
 
 pytest.importorskip("msgspec")
 
@@ -127,7 +127,7 @@ def test_many_chunks_and_long_names_give_the_reference(tmp_path, realgt_minival,
     """Read in many chunks of whole records (each a separate text scan), with one key frame's file name much
     longer than the others and a non-key record naming no known sample or sensor (ignored by both paths): the
     per-sample columns equal the reference's."""
-    import polarbevdet.data.key_frames as K
+    import polarbevdet.data.nuscenes.fast.key_frames as K
 
     def change(records):
         keys = [r for r in records if r["is_key_frame"] and "CAM_BACK/" in r["filename"]]
@@ -146,8 +146,8 @@ def test_many_chunks_and_long_names_give_the_reference(tmp_path, realgt_minival,
 def test_names_are_gathered_whole_up_to_the_end_of_the_text():
     """The file names of a chunk are gathered at the width of the longest; one that ends closer to the end of the
     text than that width (the last record's) is copied on its own, whole; UTF-8 bytes are kept as they are."""
-    from polarbevdet.data.key_frames import _string_array
-    from polarbevdet.data.table_text import TableText
+    from polarbevdet.data.nuscenes.fast.key_frames import _string_array
+    from polarbevdet.data.nuscenes.fast.table_text import TableText
 
     # the last: its window ends exactly at the end of the text ('ab"}]' is 5 bytes, the width of "abcde")
     for names in (["samples/" + "x" * 90 + ".jpg", "é/ü.jpg", "a", "b/c.pcd.bin"], ["abcde", "ab"]):

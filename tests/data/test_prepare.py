@@ -12,12 +12,12 @@ import pytest
 from conftest import DATA_SAMPLES
 
 from polarbevdet.data.classes import CAMERA_CHANNELS, DETECTION_CLASSES
-from polarbevdet.data.infos import INDEX_MEMBER, info_path, load_infos, save_infos
-from polarbevdet.data.prepare import count_boxes, prepare_data
-from polarbevdet.data.records import CameraRecord, GTBoxes, LidarRecord, SampleRecord
-from polarbevdet.data.samples import load_samples
-from polarbevdet.data.splits import read_split_file, resolve_split_scenes
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.infofiles.infos import INDEX_MEMBER, info_path, load_infos, save_infos
+from polarbevdet.data.infofiles.prepare import count_boxes, prepare_data
+from polarbevdet.data.infofiles.records import CameraRecord, GTBoxes, LidarRecord, SampleRecord
+from polarbevdet.data.nuscenes.samples import load_samples
+from polarbevdet.data.nuscenes.splits import read_split_file, resolve_split_scenes
+from polarbevdet.data.nuscenes.tables import NuScenesTables
 from polarbevdet.errors import UserError
 from polarbevdet_cli.main import main as _cli_main
 
@@ -283,7 +283,7 @@ def test_progress_bar(monkeypatch, capsys):
 
 def test_cli_default_dataroot_is_data_samples(tmp_path, capsys, monkeypatch):
     """`polarbev prepare-data --out DIR` alone prepares the embedded data_samples/ (its splits.json)."""
-    from polarbevdet.data.dataroot import default_dataroot, detect_version
+    from polarbevdet.data.nuscenes.dataroot import default_dataroot, detect_version
 
     monkeypatch.delenv("POLARBEV_DATAROOT", raising=False)
     repo_samples = DATA_SAMPLES
@@ -303,8 +303,8 @@ def test_cli_default_dataroot_is_data_samples(tmp_path, capsys, monkeypatch):
 
 
 def test_info_writer_in_the_background_writes_what_save_infos_writes(tmp_path, realgt_minival):
-    from polarbevdet.data.infos import InfoWriter, save_infos
-    from polarbevdet.data.samples import load_sample_columns
+    from polarbevdet.data.infofiles.infos import InfoWriter, save_infos
+    from polarbevdet.data.nuscenes.samples import load_sample_columns
 
     columns = load_sample_columns(realgt_minival, "v1.0-mini", check_files=False)
     save_infos(tmp_path / "a.npz", columns, meta={"x": 1})
@@ -318,8 +318,8 @@ def test_info_writer_in_the_background_writes_what_save_infos_writes(tmp_path, r
 
 
 def test_info_writer_abort_leaves_nothing(tmp_path, realgt_minival):
-    from polarbevdet.data.infos import InfoWriter
-    from polarbevdet.data.samples import load_sample_columns
+    from polarbevdet.data.infofiles.infos import InfoWriter
+    from polarbevdet.data.nuscenes.samples import load_sample_columns
 
     columns = load_sample_columns(realgt_minival, "v1.0-mini", check_files=False)
     writer = InfoWriter(tmp_path / "c.npz")

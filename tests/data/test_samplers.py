@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from polarbevdet.data.dataset import SampleKey
-from polarbevdet.data.samplers import InferenceBatchSampler, ShuffledBatchSampler
+from polarbevdet.data.loading.dataset import SampleKey
+from polarbevdet.data.loading.samplers import InferenceBatchSampler, ShuffledBatchSampler
 
 
 def _flat(batches):

@@ -15,8 +15,8 @@ import pytest
 from pyquaternion import Quaternion
 
 from polarbevdet.data.classes import CAMERA_CHANNELS, DETECTION_CLASSES
-from polarbevdet.data.samples import load_samples
-from polarbevdet.data.sensor_io import read_image_rgb, read_lidar_points
+from polarbevdet.data.nuscenes.samples import load_samples
+from polarbevdet.data.loading.sensor_io import read_image_rgb, read_lidar_points
 from polarbevdet.geometry.transforms import (
     box_corners,
     invert_transform,

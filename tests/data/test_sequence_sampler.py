@@ -10,10 +10,10 @@ from types import SimpleNamespace
 
 import pytest
 
-from polarbevdet.data.dataset import SampleKey
-from polarbevdet.data.infos import load_infos, save_infos
-from polarbevdet.data.samples import load_samples
-from polarbevdet.data.sequence_sampler import InterleavedStreams, SequenceBatchSampler, find_sequences
+from polarbevdet.data.loading.dataset import SampleKey
+from polarbevdet.data.infofiles.infos import load_infos, save_infos
+from polarbevdet.data.nuscenes.samples import load_samples
+from polarbevdet.data.loading.sequence_sampler import InterleavedStreams, SequenceBatchSampler, find_sequences
 
 from conftest import DATA_SAMPLES  # noqa: E402
 

@@ -10,7 +10,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from polarbevdet.data.table_text import RECORDS_PER_DECODE, TableText, hex_keys
+from polarbevdet.data.nuscenes.fast.table_text import RECORDS_PER_DECODE, TableText, hex_keys
 
 FIELDS = ("token", "timestamp", "name", "rotation")
 TEXT = ("token", "name")
@@ -113,7 +113,7 @@ def test_chunk_bounds_cut_between_whole_records(layout):
     """Cuts found from a newline (never inside a JSON string) or, without newlines, from the parity of all quotes
     before them: every chunk is a run of whole records, together all of them, in order; '}' and ',' inside strings
     do not make cuts."""
-    from polarbevdet.data.table_text import chunk, chunk_bounds
+    from polarbevdet.data.nuscenes.fast.table_text import chunk, chunk_bounds
 
     records = _records(400, seed=3)
     if layout == "braces in strings":
@@ -134,7 +134,7 @@ def test_chunk_bounds_refuse_escapes_where_parity_decides():
     """An escaped quote breaks quote parity: without newlines the text is not cut at all; with them a cut whose
     quotes hold it is refused (None: the general path decides), else the chunk that holds the escape is refused by
     its scan and every other chunk reads whole."""
-    from polarbevdet.data.table_text import chunk, chunk_bounds
+    from polarbevdet.data.nuscenes.fast.table_text import chunk, chunk_bounds
 
     records = _records(50)
     records[10]["name"] = 'a \\" b'  # an escaped quote: parity alone would be wrong

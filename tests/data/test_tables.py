@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from polarbevdet.data.classes import TABLE_NAMES
-from polarbevdet.data.samples import load_samples
-from polarbevdet.data.tables import NuScenesTables, check_relative_name, read_json_file, safe_data_path
+from polarbevdet.data.nuscenes.samples import load_samples
+from polarbevdet.data.nuscenes.tables import NuScenesTables, check_relative_name, read_json_file, safe_data_path
 from polarbevdet.errors import UserError
 
 
@@ -129,7 +129,7 @@ def test_symlinked_sensor_folders_inside_the_dataroot_are_fine(real_a, tmp_path)
 def test_all_plain_relative_agrees_with_the_one_by_one_test():
     import itertools
 
-    from polarbevdet.data.tables import all_plain_relative, is_plain_relative
+    from polarbevdet.data.nuscenes.tables import all_plain_relative, is_plain_relative
 
     good = "samples/CAM_FRONT/n015-2018__CAM_FRONT__1532402927612460.jpg"
     variants = ["", ".", "./a", "../a", "/abs", "\\win", "a\\b", "a/", "a/./b", "a//b", "a/.hidden", "C:x", "a:b",
@@ -142,7 +142,7 @@ def test_all_plain_relative_agrees_with_the_one_by_one_test():
 
 def test_all_plain_relative_finds_a_bad_name_at_every_place_of_its_blocks():
     """The pair test runs block by block: a bad pair at a block boundary, non-ASCII and surrogate names agree too."""
-    from polarbevdet.data import tables as T
+    from polarbevdet.data.nuscenes import tables as T
 
     good = "samples/CAM_FRONT/n015-2018__CAM_FRONT__1532402927612460.jpg"
     names = [good] * (2 * T.PAIR_BLOCK // (len(good) + 1) + 3)

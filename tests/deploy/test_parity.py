@@ -157,7 +157,7 @@ def collate_batches(a, b):
 
 def test_fixed_geometry_is_exact_for_its_calibration_only(work, data_samples_infos):
     """`--fixed-geometry` bakes the cells of one calibration: exact there, wrong for another rig (docs/deploy.md)."""
-    from polarbevdet.data.infos import load_infos
+    from polarbevdet.data.infofiles.infos import load_infos
     from polarbevdet.deploy.frames import batch_to_frame
 
     records = load_infos(data_samples_infos / "infos_val.npz")

@@ -101,10 +101,10 @@ def test_sigterm_in_the_demo_removes_its_staging_folder(tmp_path):
 
 def test_a_truncated_camera_image_is_one_line_with_workers_in_train_and_eval(data_samples_infos, tmp_path, capsys):
     """Row 4: the DataLoader worker's traceback is reduced to the worker's own one-line message."""
-    from polarbevdet.data.infos import load_infos
+    from polarbevdet.data.infofiles.infos import load_infos
     from polarbevdet_cli.main import main
 
-    from polarbevdet.data.samplers import ShuffledBatchSampler
+    from polarbevdet.data.loading.samplers import ShuffledBatchSampler
 
     root = _linked_copy(tmp_path)
     first = int(ShuffledBatchSampler(num_samples=12, batch_size=2, seed=0, epochs=1).epoch_order(0)[0])
@@ -136,8 +136,8 @@ def test_a_truncated_camera_image_is_one_line_with_workers_in_train_and_eval(dat
 
 def test_a_cut_lidar_file_is_a_size_error_naming_it(data_samples_infos, tmp_path, capsys):
     """Row 8: the size is checked in bytes (1003 bytes held 250 whole floats = 50 'points' before)."""
-    from polarbevdet.data.infos import load_infos
-    from polarbevdet.data.sensor_io import read_lidar_points
+    from polarbevdet.data.infofiles.infos import load_infos
+    from polarbevdet.data.loading.sensor_io import read_lidar_points
     from polarbevdet.errors import UserError
     from polarbevdet_cli.main import main
 

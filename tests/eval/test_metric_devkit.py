@@ -71,7 +71,7 @@ REALGT_CASES = ["mini_val-copied", "mini_val-noisy", "mini_val-tied", "mini_val-
 def realgt_runs(realgt_minival, devkit_python, tmp_path_factory):
     work = tmp_path_factory.mktemp("realgt")
     version = "v1.0-mini"
-    from polarbevdet.data.tables import NuScenesTables
+    from polarbevdet.data.nuscenes.tables import NuScenesTables
     from polarbevdet.eval.split import select_split
 
     tables = NuScenesTables(realgt_minival, version)
@@ -118,7 +118,7 @@ def test_realgt_copied_gt_is_not_perfect(realgt_runs):
 def test_realgt_dense_and_noisy_sweep(realgt_minival, devkit_python, tmp_path, seed):
     """500 boxes on every mini_val sample, and more noisy seeds, on both split paths."""
     version = "v1.0-mini"
-    from polarbevdet.data.tables import NuScenesTables
+    from polarbevdet.data.nuscenes.tables import NuScenesTables
     from polarbevdet.eval.split import select_split
 
     mv = list(select_split(NuScenesTables(realgt_minival, version), "mini_val").sample_tokens)
@@ -243,7 +243,7 @@ def synth_runs(devkit_python, tmp_path_factory):
     version = "v1.0-synth"
     make_synthetic(root, SyntheticConfig(seed=3, scenes=4, samples_per_scene=8, objects_per_scene=50,
                                          tables_only=True, version=version))
-    from polarbevdet.data.tables import NuScenesTables
+    from polarbevdet.data.nuscenes.tables import NuScenesTables
     from polarbevdet.eval.split import select_split
 
     tables = NuScenesTables(root, version)

@@ -227,8 +227,8 @@ def test_empty_submission_gives_a_zero_report(tmp_path):
 
 def test_gt_velocity_rule(tmp_path):
     """Centred difference over 1 s; a 2 s gap (> 1.5 s one-sided) gives NaN; >3 s centred gives NaN."""
-    from polarbevdet.data.annotations import load_annotations
-    from polarbevdet.data.tables import NuScenesTables
+    from polarbevdet.data.nuscenes.annotations import load_annotations
+    from polarbevdet.data.nuscenes.tables import NuScenesTables
 
     frames = [Frame(boxes=[Ann("vehicle.car", (0.0, 0.0, 0.0), instance="a")]),
               Frame(boxes=[Ann("vehicle.car", (1.0, 2.0, 0.0), instance="a")]),

@@ -14,8 +14,8 @@ import pytest
 
 import metric_reference as ref
 from metric_cases import gt_boxes, make_results, reorder, write_results
-from polarbevdet.data.annotations import load_annotations
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.nuscenes.annotations import load_annotations
+from polarbevdet.data.nuscenes.tables import NuScenesTables
 from polarbevdet.eval.accumulate import ClassBoxes, candidate_edges, greedy_match, rank_order
 from polarbevdet.eval.boxes import angle_diff, quaternion_yaw
 from polarbevdet.eval.evaluate import evaluate_results

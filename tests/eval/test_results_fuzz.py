@@ -31,7 +31,7 @@ VERSION, SPLIT = "v1.0-mini", "mini_val"
 
 @pytest.fixture(scope="module")
 def base(realgt_minival) -> dict:
-    from polarbevdet.data.tables import NuScenesTables
+    from polarbevdet.data.nuscenes.tables import NuScenesTables
     from polarbevdet.eval.split import select_split
 
     tokens = list(select_split(NuScenesTables(realgt_minival, VERSION), SPLIT).sample_tokens)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.data.loading.batch import CameraGeometry
 from polarbevdet.geometry import grids_torch as gt
 from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
 from polarbevdet.geometry.transforms import make_transform, quat_to_matrix, transform_points, unproject_from_image

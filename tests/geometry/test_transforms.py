@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pyquaternion import Quaternion
 
-from polarbevdet.data.records import CameraRecord
+from polarbevdet.data.infofiles.records import CameraRecord
 from polarbevdet.geometry.transforms import (
     box_corners,
     invert_transform,

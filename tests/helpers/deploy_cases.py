@@ -33,8 +33,8 @@ def export_once(checkpoint: Path, work: Path, **options) -> Path:
 def scene_frames(cfg, infos_file: Path, dataroot: Path, count: int, *, scene: int = 0) -> list:
     """The first `count` key frames (test-time batches of one) of the `scene`-th scene of an info file, in time
     order, the first one starting the sequence."""
-    from polarbevdet.data.dataset import DetectionDataset, SampleKey, collate
-    from polarbevdet.data.infos import load_infos
+    from polarbevdet.data.loading.dataset import DetectionDataset, SampleKey, collate
+    from polarbevdet.data.infofiles.infos import load_infos
 
     records = load_infos(infos_file)
     scenes = sorted({r.scene_token for r in records})

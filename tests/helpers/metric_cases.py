@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from polarbevdet.data.annotations import load_annotations
+from polarbevdet.data.nuscenes.annotations import load_annotations
 from polarbevdet.data.classes import ATTRIBUTES, DETECTION_CLASSES
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.nuscenes.tables import NuScenesTables
 from polarbevdet.eval.boxes import quaternion_yaw
 from polarbevdet.eval.gt import lidar_ego_translations
 

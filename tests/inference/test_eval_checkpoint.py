@@ -43,7 +43,7 @@ def test_checkpoint_eval_equals_results_eval_of_its_own_file(trained_run, data_s
     assert names == [".polarbev-output.json", "distance_breakdown.csv", "metrics_summary.json", "per_class.csv",
                      "results_nusc.json"]
     doc = parse_results_json(out / "results_nusc.json")
-    from polarbevdet.data.infos import load_infos
+    from polarbevdet.data.infofiles.infos import load_infos
 
     assert set(doc["results"]) == set(load_infos(data_samples_infos / "infos_val.npz").tokens)
     assert doc["meta"]["use_camera"] is True and all(len(b) <= 500 for b in doc["results"].values())

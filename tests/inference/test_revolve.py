@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 import torch
 
-from polarbevdet.data.augment import camera_center
-from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.data.loading.augment import camera_center
+from polarbevdet.data.loading.batch import CameraGeometry
 from polarbevdet.data.classes import CAMERA_CHANNELS
-from polarbevdet.data.dataset import DetectionDataset, collate
-from polarbevdet.data.samples import load_samples
+from polarbevdet.data.loading.dataset import DetectionDataset, collate
+from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.inference.revolve import (
     permute_cameras,
     revolve_angle,

@@ -20,9 +20,9 @@ import torch
 from torch import nn
 
 from conftest import DATA_SAMPLES
-from polarbevdet.data.batch import CameraGeometry
-from polarbevdet.data.dataset import DetectionDataset, collate
-from polarbevdet.data.infos import load_infos
+from polarbevdet.data.loading.batch import CameraGeometry
+from polarbevdet.data.loading.dataset import DetectionDataset, collate
+from polarbevdet.data.infofiles.infos import load_infos
 from polarbevdet.eval.evaluate import evaluate_results
 from polarbevdet.inference.predict import predict_to_results
 from polarbevdet.inference.revolve import revolve_angle, rig_centers, rotate_detections

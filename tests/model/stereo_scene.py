@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from polarbevdet.data.augment import BDAParams, bev_T_ego_matrix, camera_center, image_aug_matrix, sample_image_aug
-from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.data.loading.augment import BDAParams, bev_T_ego_matrix, camera_center, image_aug_matrix, sample_image_aug
+from polarbevdet.data.loading.batch import CameraGeometry
 from polarbevdet.model.config import AugmentConfig
 from polarbevdet.model.frustum import reference_rig_geometry
 

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from polarbevdet.data.augment import ImageAug, image_aug_matrix
-from polarbevdet.data.batch import CameraGeometry
-from polarbevdet.data.depth_target import depth_map, lidar_to_camera, project_points
-from polarbevdet.data.samples import load_samples
-from polarbevdet.data.sensor_io import read_lidar_points
+from polarbevdet.data.loading.augment import ImageAug, image_aug_matrix
+from polarbevdet.data.loading.batch import CameraGeometry
+from polarbevdet.data.loading.depth_target import depth_map, lidar_to_camera, project_points
+from polarbevdet.data.nuscenes.samples import load_samples
+from polarbevdet.data.loading.sensor_io import read_lidar_points
 from polarbevdet.model.depth_net import DepthNet, camera_parameters, depth_loss
 from polarbevdet.model.frustum import DepthBins, make_frustum, pixel_to_feature_cell
 

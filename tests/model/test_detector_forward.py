@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from polarbevdet.data.batch import CameraGeometry
-from polarbevdet.data.dataset import DetectionDataset, collate
-from polarbevdet.data.samples import load_samples
+from polarbevdet.data.loading.batch import CameraGeometry
+from polarbevdet.data.loading.dataset import DetectionDataset, collate
+from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.model.config import PRESETS, apply_overrides, get_preset
 from polarbevdet.model.detector import BEVDetector, DetectorOutput, build_model
 

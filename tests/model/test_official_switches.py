@@ -9,7 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from polarbevdet.data.samples import load_samples
+from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.geometry.grids import PolarGrid
 from polarbevdet.model.bev_encoder import BEVBasicBlock, BEVEncoder, BEVPreprocess
 from polarbevdet.model.circular import upsample_bev
@@ -133,7 +133,7 @@ def test_floor_rounding_moves_the_depth_target_down_half_a_bin():
 
 def test_nan_velocity_zero_trains_unknown_velocity_as_zero(real_a):
     """The real fixture has no prev/next annotation, so the devkit's GT velocity is NaN for every box."""
-    from polarbevdet.data.dataset import DetectionDataset
+    from polarbevdet.data.loading.dataset import DetectionDataset
 
     rec = load_samples(real_a, "v1.0-mini")
     base = get_preset("tiny-polar")
@@ -159,7 +159,7 @@ def test_nan_velocity_zero_trains_unknown_velocity_as_zero(real_a):
 def test_all_official_switches_together_train_two_steps(base, real_a):
     """official_switches on a tiny temporal model (DCN included): two training steps with memory on the real
     fixture (augmented), finite losses, gradients into the DCN offsets, the occlusion-filtered 2D targets."""
-    from polarbevdet.data.dataset import DetectionDataset, collate
+    from polarbevdet.data.loading.dataset import DetectionDataset, collate
     from polarbevdet.model.config import official_switches
 
     torch.manual_seed(0)

@@ -121,8 +121,8 @@ REDUCED = ["data.image_size=128,352", "image_encoder.pretrained=none"]
 
 
 def _batch(cfg, data_samples_infos, *, train: bool = True):
-    from polarbevdet.data.dataset import DetectionDataset, SampleKey, collate
-    from polarbevdet.data.infos import load_infos
+    from polarbevdet.data.loading.dataset import DetectionDataset, SampleKey, collate
+    from polarbevdet.data.infofiles.infos import load_infos
 
     recs = load_infos(data_samples_infos / "infos_train.npz")
     ds = DetectionDataset(recs, dataroot=DATA_SAMPLES, cfg=cfg, train=train, seed=0)

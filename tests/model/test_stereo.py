@@ -243,7 +243,7 @@ def test_interpolation_equals_numpy_interp_with_zero_ends():
 # ------------------------------------------------------------------------------------------------ model
 def _batch(frames, starts, *, seed: int, stamp: int):
     """A Batch of random images on rig frames [(geometry, global_T_bev), ...] (one per slot)."""
-    from polarbevdet.data.batch import Batch, CameraGeometry
+    from polarbevdet.data.loading.batch import Batch, CameraGeometry
 
     g = torch.Generator().manual_seed(seed)
     cat = lambda name: torch.cat([getattr(f[0], name) for f in frames])  # noqa: E731
@@ -359,9 +359,9 @@ def test_memory_round_trip_and_bitwise_resume():
 def test_tiny_stereo_preset_trains_over_three_frames_with_a_sequence_start():
     """data_samples/: two slots, three steps, slot 1 starts a new scene at step 3 (as the temporal detector test)."""
     from conftest import DATA_SAMPLES
-    from polarbevdet.data.dataset import DetectionDataset, SampleKey, collate
-    from polarbevdet.data.samples import load_samples
-    from polarbevdet.data.sequence_sampler import find_sequences
+    from polarbevdet.data.loading.dataset import DetectionDataset, SampleKey, collate
+    from polarbevdet.data.nuscenes.samples import load_samples
+    from polarbevdet.data.loading.sequence_sampler import find_sequences
     from polarbevdet.model.temporal import TemporalMemory
 
     if not (DATA_SAMPLES / "v1.0-synth").is_dir():

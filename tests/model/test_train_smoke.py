@@ -21,7 +21,7 @@ STEPS = 20
 
 @pytest.fixture(scope="module")
 def data_samples():
-    from polarbevdet.data.dataroot import detect_version
+    from polarbevdet.data.nuscenes.dataroot import detect_version
 
     if not DATA_SAMPLES.is_dir() or not any(DATA_SAMPLES.iterdir()):
         if os.environ.get("CI"):
@@ -41,8 +41,8 @@ def one_thread():
 
 @pytest.mark.parametrize("preset", ["tiny-polar", "tiny-cartesian"])
 def test_a_few_steps_halve_the_total_loss_and_decode(preset, data_samples, tmp_path, one_thread):
-    from polarbevdet.data.dataset import DetectionDataset, collate
-    from polarbevdet.data.samples import load_samples
+    from polarbevdet.data.loading.dataset import DetectionDataset, collate
+    from polarbevdet.data.nuscenes.samples import load_samples
     from polarbevdet.eval.results import parse_results_json
     from polarbevdet.model.config import get_preset
     from polarbevdet.model.detector import build_model

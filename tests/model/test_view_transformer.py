@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from polarbevdet.data.batch import CameraGeometry
-from polarbevdet.data.samples import load_samples
-from polarbevdet.data.sensor_io import read_lidar_points
+from polarbevdet.data.loading.batch import CameraGeometry
+from polarbevdet.data.nuscenes.samples import load_samples
+from polarbevdet.data.loading.sensor_io import read_lidar_points
 from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
 from polarbevdet.geometry.transforms import invert_transform, transform_points
 from polarbevdet.model.frustum import DepthBins, pixel_to_feature_cell, reference_rig_geometry

@@ -20,9 +20,9 @@ from typing import Sequence
 
 import numpy as np
 
-from polarbevdet.data.augment import transform_boxes
-from polarbevdet.data.records import SampleRecord
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.loading.augment import transform_boxes
+from polarbevdet.data.infofiles.records import SampleRecord
+from polarbevdet.data.nuscenes.tables import NuScenesTables
 from polarbevdet.errors import UserError
 from polarbevdet.geometry.transforms import invert_transform, quat_to_matrix
 
@@ -41,7 +41,7 @@ class SampleView:
 def select_records(*, dataroot: str | os.PathLike, version: str, sample: str | None = None,
                    scene: str | None = None) -> tuple[NuScenesTables, list[SampleRecord]]:
     """The key frames to draw: one sample, or every key frame of a scene in time order."""
-    from polarbevdet.data.samples import load_samples
+    from polarbevdet.data.nuscenes.samples import load_samples
 
     if (sample is None) == (scene is None):
         raise UserError("give exactly one of --sample TOKEN and --scene NAME")

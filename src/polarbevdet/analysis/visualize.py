@@ -25,7 +25,7 @@ from typing import Sequence
 import numpy as np
 
 from polarbevdet.analysis.scene_view import SampleView
-from polarbevdet.data.augment import resize_matrix
+from polarbevdet.data.loading.augment import resize_matrix
 from polarbevdet.data.classes import DETECTION_CLASSES
 from polarbevdet.geometry.grids import BEVGrid, CartesianGrid, PolarGrid
 
@@ -58,7 +58,7 @@ def camera_panels(view: SampleView, *, dataroot: str | os.PathLike, width: int =
     """The sample's cameras (CAMERA_CHANNELS order) read and resized to `width` px."""
     from PIL import Image
 
-    from polarbevdet.data.sensor_io import read_image_rgb
+    from polarbevdet.data.loading.sensor_io import read_image_rgb
 
     out = []
     for cam in view.record.cameras:

@@ -76,7 +76,7 @@ class ExportResult:
 def rig_frames(cfg, batch: int, frames: int, seed: int = 0) -> list:
     """`frames` consecutive batches on the reference nuScenes rig at the config's image size: random images, the ego
     moving 1.5 m and 2° per frame, 0.5 s apart, the first starting a sequence."""
-    from polarbevdet.data.batch import Batch
+    from polarbevdet.data.loading.batch import Batch
     from polarbevdet.model.frustum import reference_rig_geometry
 
     gen = torch.Generator().manual_seed(seed)
@@ -95,7 +95,7 @@ def rig_frames(cfg, batch: int, frames: int, seed: int = 0) -> list:
 
 
 def _info_frames(cfg, records, dataroot, sample: str | None, batch: int, frames: int) -> tuple[list, str]:
-    from polarbevdet.data.dataset import DetectionDataset, SampleKey, collate
+    from polarbevdet.data.loading.dataset import DetectionDataset, SampleKey, collate
 
     if len(records) == 0:
         raise UserError("--infos: the split has no samples")

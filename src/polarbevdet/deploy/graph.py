@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.data.loading.batch import CameraGeometry
 from polarbevdet.deploy import graph_ops
 from polarbevdet.deploy.graph_temporal import MEMORY_KEYS, STEREO_KEYS, stereo_term, temporal_fuse
 from polarbevdet.deploy.pooling import scatter_index, splat

@@ -27,7 +27,7 @@ from polarbevdet.deploy import graph_ops
 from polarbevdet.model.stereo import interpolate_hypotheses, select_hypotheses
 from polarbevdet.model.stereo_cost import augmented_intrinsics, cost_volume_reference
 from polarbevdet.model.temporal.align import bilinear_sample, column_mode, sample_coords
-from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.data.loading.batch import CameraGeometry
 
 MEMORY_KEYS = ("maps", "global_T_bev", "timestamps", "valid")  # TemporalMemory's tensors, in this order
 STEREO_KEYS = ("features", "pix_T_cam", "post_T_img", "bev_T_cam", "global_T_bev")  # StereoMemory's

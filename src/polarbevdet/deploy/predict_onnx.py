@@ -56,7 +56,7 @@ def predict_onnx_to_results(*, detector: OnnxDetector, records: Sequence, dataro
     """Run `detector` over `records` and write the nuScenes results JSON to `out_path` (atomically)."""
     import torch
 
-    from polarbevdet.data.dataset import DetectionDataset, collate
+    from polarbevdet.data.loading.dataset import DetectionDataset, collate
     from polarbevdet.inference.predict import inference_batches
     from polarbevdet.inference.results import batch_to_nuscenes, write_results
     from polarbevdet.model.config import config_from_dict
@@ -107,7 +107,7 @@ def evaluate_onnx(*, onnx: str | os.PathLike, infos: str | os.PathLike, dataroot
                   progress: bool = True) -> OnnxEval:
     """Inference of the exported graph `onnx` on `split` into out_dir/results_name, then the metric (the report of
     `eval --checkpoint`; metrics_summary.json's meta names the graph)."""
-    from polarbevdet.data.infos import load_infos
+    from polarbevdet.data.infofiles.infos import load_infos
     from polarbevdet.eval.evaluate import evaluate_results
     from polarbevdet.inference.predict import resolve_split_infos
 

@@ -14,7 +14,7 @@ from polarbevdet.errors import UserError
 
 def info_file_split(path: Path) -> str | None:
     """The split an info file holds: prepare-data's meta, else its name (infos_<split>.npz)."""
-    from polarbevdet.data.infos import load_infos
+    from polarbevdet.data.infofiles.infos import load_infos
 
     split = load_infos(path).meta.get("split")
     if split:
@@ -26,7 +26,7 @@ def info_file_split(path: Path) -> str | None:
 def resolve_infos(infos: Path, split: str | None) -> Path:
     """`--infos DIR [--split S]` -> DIR/infos_S.npz (S defaults to train), or `--infos FILE`, whose split must be
     `--split` when that is given (never ignored)."""
-    from polarbevdet.data.infos import info_path
+    from polarbevdet.data.infofiles.infos import info_path
 
     infos = Path(infos)
     if infos.is_file():
@@ -59,7 +59,7 @@ def build_train_request(*, preset: str | None, overrides: Sequence[str], recipe:
                         max_steps: int | None, max_minutes: float | None, batch_size: int | None, workers: int | None,
                         device: str | None, resume: bool, command: list[str],
                         init_from: Path | None = None, eval_options: dict | None = None) -> TrainRequest:
-    from polarbevdet.data.dataroot import default_dataroot
+    from polarbevdet.data.nuscenes.dataroot import default_dataroot
     from polarbevdet.engine.distributed import resolve_device
     from polarbevdet.model.config import apply_overrides, get_preset
 

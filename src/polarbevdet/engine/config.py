@@ -91,7 +91,7 @@ class TrainConfig:
     threads: int = -1  # intra-op threads per process; -1 = auto
     prefetch_factor: int = 2
     # MiB per data process of warped images and depth maps kept when their augmentation repeats
-    # (polarbevdet.data.decoded_cache; identical values); 0 = off
+    # (polarbevdet.data.loading.decoded_cache; identical values); 0 = off
     data_cache_mib: int = 0
     seq_split_num: int = 2  # temporal models: each scene streamed as this many sequences per epoch (authors: 2)
     # temporal models: sequence streams interleaved per batch slot, each with its own memory, so that consecutive

@@ -70,7 +70,7 @@ def build_eval_spec(*, infos: Path | None, split: str | None, dataroot: Path | N
     if step % checkpoint_every:
         raise UserError(f"--eval-every {step}: evaluations score checkpoints, so it must be a multiple of "
                         f"train.checkpoint_every={checkpoint_every}")
-    from polarbevdet.data.dataroot import resolve_dataroot
+    from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
     from polarbevdet.inference.predict import resolve_split_infos
 
     root, version = resolve_dataroot(str(dataroot if dataroot is not None else train_dataroot), None)

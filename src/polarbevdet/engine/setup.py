@@ -11,8 +11,8 @@ from typing import Any
 
 import torch
 
-from polarbevdet.data.dataset import DetectionDataset, collate
-from polarbevdet.data.samplers import ShuffledBatchSampler
+from polarbevdet.data.loading.dataset import DetectionDataset, collate
+from polarbevdet.data.loading.samplers import ShuffledBatchSampler
 from polarbevdet.engine.config import TrainConfig, sampler_epochs
 from polarbevdet.engine.distributed import DistContext
 from polarbevdet.errors import UserError
@@ -68,7 +68,7 @@ class TrainData:
         common = dict(seed=self.train_cfg.seed, epochs=epochs, start_epoch=start_epoch,
                       start_batch=start_batch, rank=self.ctx.rank, world_size=self.ctx.world_size)
         if self.temporal:
-            from polarbevdet.data.sequence_sampler import training_batches
+            from polarbevdet.data.loading.sequence_sampler import training_batches
 
             return training_batches(self.dataset.samples, batch_size=self.train_cfg.batch_size,
                                     groups=self.stream_groups, skip=skip, seq_split_num=self.train_cfg.seq_split_num,
@@ -94,7 +94,7 @@ def is_temporal_config(model_cfg) -> bool:
 
 def build_train_data(*, model_cfg, train_cfg: TrainConfig, infos: Path, dataroot: Path,
                      ctx: DistContext, check: bool = True) -> TrainData:
-    from polarbevdet.data.infos import load_infos
+    from polarbevdet.data.infofiles.infos import load_infos
 
     records = load_infos(infos)
     if len(records) == 0:

@@ -18,7 +18,7 @@ from typing import Any, Sequence
 import torch
 from torch import nn
 
-from polarbevdet.data.batch import Batch
+from polarbevdet.data.loading.batch import Batch
 from polarbevdet.engine.distributed import DistContext
 from polarbevdet.engine.ema import ModelEMA
 

@@ -134,7 +134,7 @@ class DetectionConfig:
     @classmethod
     def load(cls, path: str | os.PathLike) -> "DetectionConfig":
         """A devkit-style config JSON (e.g. a copy of `detection_cvpr_2019.json`)."""
-        from polarbevdet.data.tables import read_json_file
+        from polarbevdet.data.nuscenes.tables import read_json_file
 
         return cls.from_dict(read_json_file(path, "detection config file"), where=str(path))
 

@@ -18,7 +18,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from polarbevdet.data.classes import CLASS_INDEX
-from polarbevdet.data.tables import NuScenesTables, gc_paused
+from polarbevdet.data.nuscenes.tables import NuScenesTables, gc_paused
 from polarbevdet.eval.accumulate import MetricCurves, accumulate_all
 from polarbevdet.eval.boxes import BoxArrays
 from polarbevdet.eval.config import DetectionConfig

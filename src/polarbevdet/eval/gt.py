@@ -1,6 +1,6 @@
 """Ground truth and ego positions of the evaluated samples, from the tables (spec §2, §4.1).
 
-GT boxes come from `polarbevdet.data.annotations.load_annotations` (category mapping, attributes, the
+GT boxes come from `polarbevdet.data.nuscenes.annotations.load_annotations` (category mapping, attributes, the
 devkit's velocity rule, table order); here they are flattened into one `BoxArrays` in sample order, with
 `num_pts = num_lidar_pts + num_radar_pts` and score -1, plus the bicycle racks of each sample. A GT box with a
 size <= 0 is a one-line error naming its token (the devkit refuses it too).
@@ -16,9 +16,9 @@ from typing import Sequence
 
 import numpy as np
 
-from polarbevdet.data.annotations import load_annotations_flat
+from polarbevdet.data.nuscenes.annotations import load_annotations_flat
 from polarbevdet.data.classes import ATTRIBUTES, CLASS_INDEX, LIDAR_CHANNEL
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.nuscenes.tables import NuScenesTables
 from polarbevdet.errors import UserError
 from polarbevdet.eval.boxes import NO_ATTRIBUTE, BoxArrays
 

@@ -20,8 +20,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from polarbevdet.data.splits import OFFICIAL_SPLIT_VERSION_SUFFIX, official_splits, parse_split_mapping
-from polarbevdet.data.tables import NuScenesTables, read_json_file
+from polarbevdet.data.nuscenes.splits import OFFICIAL_SPLIT_VERSION_SUFFIX, official_splits, parse_split_mapping
+from polarbevdet.data.nuscenes.tables import NuScenesTables, read_json_file
 from polarbevdet.errors import UserError
 
 

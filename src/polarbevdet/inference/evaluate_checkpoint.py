@@ -38,9 +38,9 @@ def split_file_of_infos(records, split: str, *, dataroot, version: str, given, f
     (prepare-data --split-file F stores them in its meta), so `eval --checkpoint` needs no second --split-file."""
     import json
 
-    from polarbevdet.data.splits import parse_split_mapping, version_splits_file
-    from polarbevdet.data.tables import read_json_file
-    from polarbevdet.data.splits import OFFICIAL_SPLIT_VERSION_SUFFIX
+    from polarbevdet.data.nuscenes.splits import parse_split_mapping, version_splits_file
+    from polarbevdet.data.nuscenes.tables import read_json_file
+    from polarbevdet.data.nuscenes.splits import OFFICIAL_SPLIT_VERSION_SUFFIX
 
     if given is not None or split in OFFICIAL_SPLIT_VERSION_SUFFIX:
         return given, None
@@ -80,7 +80,7 @@ def evaluate_checkpoint(
 ) -> CheckpointEval:
     """Inference of `checkpoint` on `split` into out_dir/results_name, then the metric (not with format_only).
     revolve_step K > 0: the revolving test (`inference.revolve`; `revolve_mode` "rig" or "slots")."""
-    from polarbevdet.data.infos import load_infos
+    from polarbevdet.data.infofiles.infos import load_infos
     from polarbevdet.engine.distributed import resolve_device
     from polarbevdet.eval.evaluate import evaluate_results
 

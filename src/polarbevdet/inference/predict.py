@@ -5,7 +5,7 @@
     ─► inference.results (BEV → key ego → global) ─► results_nusc.json (atomic)
 
 Single-frame models run batches of consecutive samples. Temporal models run every scene in time order
-with the memory carried, one scene per batch slot (`polarbevdet.data.sequence_sampler`, eval mode).
+with the memory carried, one scene per batch slot (`polarbevdet.data.loading.sequence_sampler`, eval mode).
 `revolve_step` / `revolve_mode` run the revolving test (`polarbevdet.inference.revolve`): every batch, every
 frame of a temporal model included, is revolved before the model and its predictions are turned back before
 export. The lower-level hooks: `camera_permutation` feeds camera image perm[j] at slot j (slot calibration);
@@ -41,9 +41,9 @@ def resolve_split_infos(infos_dir: str | os.PathLike, split: str, *, dataroot: s
                         version: str, split_file: str | os.PathLike | None = None) -> Path:
     """The info file holding split `split`: infos_<split>.npz, or that of a split with the same scene list
     (prepare-data writes one file per distinct list: `synth_val` of the synthetic sets is `infos_val.npz`)."""
-    from polarbevdet.data.infos import info_path
-    from polarbevdet.data.splits import parse_split_mapping, read_split_file, version_splits_file
-    from polarbevdet.data.tables import read_json_file
+    from polarbevdet.data.infofiles.infos import info_path
+    from polarbevdet.data.nuscenes.splits import parse_split_mapping, read_split_file, version_splits_file
+    from polarbevdet.data.nuscenes.tables import read_json_file
 
     infos_dir = Path(infos_dir)
     if infos_dir.is_file():
@@ -90,10 +90,10 @@ def load_model_for_inference(checkpoint: "str | os.PathLike | Checkpoint", *, de
 def inference_batches(dataset, *, batch_size: int, temporal: bool) -> Any:
     """The batch sampler of inference: consecutive samples, or (temporal) one scene per slot in time order. Shared
     with the ONNX Runtime path (`deploy.predict_onnx`)."""
-    from polarbevdet.data.samplers import InferenceBatchSampler
+    from polarbevdet.data.loading.samplers import InferenceBatchSampler
 
     if temporal:
-        from polarbevdet.data.sequence_sampler import SequenceBatchSampler
+        from polarbevdet.data.loading.sequence_sampler import SequenceBatchSampler
 
         return SequenceBatchSampler(dataset.samples, batch_size=batch_size, train=False)
     return InferenceBatchSampler(order=range(len(dataset)), batch_size=batch_size)
@@ -116,7 +116,7 @@ def predict_to_results(
     revolve_mode: str = "rig",
 ) -> PredictSummary:
     """Run `model` over `records` and write the nuScenes results JSON to `out_path` (atomically)."""
-    from polarbevdet.data.dataset import DetectionDataset, collate
+    from polarbevdet.data.loading.dataset import DetectionDataset, collate
     from polarbevdet.inference.results import batch_to_nuscenes, write_results
     from polarbevdet.utils.progress import progress as progress_bar
 

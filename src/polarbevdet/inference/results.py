@@ -1,7 +1,7 @@
 """BEV detections -> nuScenes results format (spec `nuscenes_detection_eval.md` §3).
 
 Frames (docs/conventions.md): BEV --ego_T_bev--> key ego --global_T_ego--> global, both applied with
-`polarbevdet.data.augment.transform_boxes` (the data layer's own box transform: rotations about z, flips,
+`polarbevdet.data.loading.augment.transform_boxes` (the data layer's own box transform: rotations about z, flips,
 uniform scale, translations — BDA and the origin shift), in float64 numpy:
 - translation: the box's geometric centre mapped through both transforms (nuScenes `translation` is the
   centre, so no bottom-centre shift);
@@ -10,7 +10,7 @@ uniform scale, translations — BDA and the origin shift), in float64 numpy:
   its `rotation` is the yaw-only quaternion (w, x, y, z) of the mapped heading's azimuth (GT boxes are yaw-only
   too; the metric reads the yaw only);
 - velocity: (vx, vy, 0) mapped by the linear parts, (vx, vy) global;
-- attribute: the rule of `polarbevdet.data.attributes.attribute_for` from the speed ‖v‖ (moving above 0.2 m/s;
+- attribute: the rule of `polarbevdet.data.nuscenes.attributes.attribute_for` from the speed ‖v‖ (moving above 0.2 m/s;
   a still bus is vehicle.stopped, any other still vehicle vehicle.parked, as mmdet3d's nuScenes output).
 """
 
@@ -20,8 +20,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from polarbevdet.data.attributes import MOVING_SPEED, attribute_for
-from polarbevdet.data.augment import transform_boxes
+from polarbevdet.data.nuscenes.attributes import MOVING_SPEED, attribute_for
+from polarbevdet.data.loading.augment import transform_boxes
 from polarbevdet.data.classes import DETECTION_CLASSES
 from polarbevdet.errors import UserError
 from polarbevdet.geometry.transforms import quat_from_yaw

@@ -54,7 +54,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from polarbevdet.data.batch import Batch, CameraGeometry
+from polarbevdet.data.loading.batch import Batch, CameraGeometry
 from polarbevdet.data.classes import CAMERA_CHANNELS
 from polarbevdet.inference.revolve_options import REVOLVE_MODES  # noqa: F401 - re-exported for its callers
 from polarbevdet.model.heads.decode import Detections

@@ -32,7 +32,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.data.loading.batch import CameraGeometry
 from polarbevdet.model.deform_conv import ModulatedDeformConv2d
 from polarbevdet.model.frustum import DepthBins
 from polarbevdet.model.image_encoder import BasicBlock

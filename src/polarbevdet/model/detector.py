@@ -35,7 +35,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from polarbevdet.data.batch import Batch
+from polarbevdet.data.loading.batch import Batch
 from polarbevdet.model.depth_net import depth_loss
 from polarbevdet.model.precision import float32_region, to_float32
 from polarbevdet.model.sae import SAE_POSITIONS

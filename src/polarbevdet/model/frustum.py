@@ -31,7 +31,7 @@ from typing import Literal
 
 import torch
 
-from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.data.loading.batch import CameraGeometry
 
 Placement = Literal["centre", "official"]
 

@@ -28,7 +28,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.data.loading.batch import CameraGeometry
 from polarbevdet.model.image_neck import SecondFPNNeck
 from polarbevdet.model.stereo_cost import cost_volume, cost_volume_reference, stereo_projection
 from polarbevdet.model.temporal.stereo_memory import StereoMemory

@@ -30,7 +30,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.data.loading.batch import CameraGeometry
 from polarbevdet.model.precision import float32_region
 
 MIN_DEPTH = 1e-5  # metres: a projected point must be in front of the previous camera (the authors' 1e-5)

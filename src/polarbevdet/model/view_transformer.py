@@ -18,7 +18,7 @@ from collections import OrderedDict
 import torch
 from torch import nn
 
-from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.data.loading.batch import CameraGeometry
 from polarbevdet.geometry.grids import BEVGrid, CartesianGrid, PolarGrid
 from polarbevdet.geometry.grids_torch import flat_cell_index
 from polarbevdet.model.bev_pool import PoolingPlan, bev_pool, bev_pool_naive, make_plan

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from polarbevdet.data.attributes import MOVING_SPEED
+from polarbevdet.data.nuscenes.attributes import MOVING_SPEED
 from polarbevdet.data.classes import CAMERA_CHANNELS
 from polarbevdet.synthetic.catalog import visibility_token
 from polarbevdet.synthetic.config import SyntheticConfig

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from polarbevdet.data.attributes import CYCLES, attribute_of
+from polarbevdet.data.nuscenes.attributes import CYCLES, attribute_of
 from polarbevdet.data.classes import CATEGORY_TO_DETECTION
 from polarbevdet.synthetic.config import SyntheticConfig
 from polarbevdet.synthetic.materials import BANDS, SOLID, WINDOWS, GroundStyle

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.data.loading.batch import CameraGeometry
 from polarbevdet.model.heads.aux2d import Aux2DHead
 from polarbevdet.model.heads.losses import box_iou_giou
 from polarbevdet.model.heads.matching import MatchCosts, hungarian_match, match_cost

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from polarbevdet.data.augment import BDAParams, bev_T_ego_matrix, camera_center, transform_boxes
+from polarbevdet.data.loading.augment import BDAParams, bev_T_ego_matrix, camera_center, transform_boxes
 from polarbevdet.data.classes import CAMERA_CHANNELS, DETECTION_CLASSES
-from polarbevdet.data.samples import load_samples
+from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
 from polarbevdet.geometry.transforms import box_corners, invert_transform, transform_points, wrap_angle
 from polarbevdet.model.heads.center_head import CenterHead
@@ -151,7 +151,7 @@ def any_corner_visible(corners_cam: np.ndarray, k: np.ndarray, size: tuple[int, 
 
 
 def test_2d_targets_enclose_the_objects_in_the_real_images(real_a, tmp_path):
-    from polarbevdet.data.sensor_io import read_image_rgb, read_lidar_points
+    from polarbevdet.data.loading.sensor_io import read_image_rgb, read_lidar_points
 
     rec = load_samples(real_a, "v1.0-mini")[0]
     gt = rec.gt
@@ -168,7 +168,7 @@ def test_2d_targets_enclose_the_objects_in_the_real_images(real_a, tmp_path):
     from polarbevdet.geometry.transforms import quat_to_matrix
 
     #    over all 69 annotations (the devkit draws the pushable/pullable trolley too; our GT has 68)
-    from polarbevdet.data.tables import NuScenesTables
+    from polarbevdet.data.nuscenes.tables import NuScenesTables
 
     anns = NuScenesTables(real_a, "v1.0-mini").table("sample_annotation")
     assert len(anns) == 69

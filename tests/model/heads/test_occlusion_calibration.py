@@ -14,9 +14,9 @@ import pytest
 import torch
 from official_2d_targets import annotation_corners_global, camera_transforms, official_image_targets
 
-from polarbevdet.data.augment import image_aug_matrix, sample_image_aug
-from polarbevdet.data.samples import load_samples
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.loading.augment import image_aug_matrix, sample_image_aug
+from polarbevdet.data.nuscenes.samples import load_samples
+from polarbevdet.data.nuscenes.tables import NuScenesTables
 from polarbevdet.model.config import AugmentConfig, get_preset
 from polarbevdet.model.heads.targets2d import project_boxes
 

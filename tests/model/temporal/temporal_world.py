@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from polarbevdet.data.augment import BDAParams, bev_T_ego_matrix
+from polarbevdet.data.loading.augment import BDAParams, bev_T_ego_matrix
 from polarbevdet.geometry.grids import BEVGrid, PolarGrid
 from polarbevdet.geometry.grids_torch import cell_centres
 from polarbevdet.model.temporal.align import transform_xy

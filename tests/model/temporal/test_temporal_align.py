@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from polarbevdet.data.augment import BDAParams
+from polarbevdet.data.loading.augment import BDAParams
 from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
 from polarbevdet.model.temporal.align import (
     align_bev,

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from polarbevdet.data.augment import sample_bda
-from polarbevdet.data.dataset import bev_frame
-from polarbevdet.data.samples import load_samples
+from polarbevdet.data.loading.augment import sample_bda
+from polarbevdet.data.loading.dataset import bev_frame
+from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
 from polarbevdet.geometry.grids_torch import cell_centres
 from polarbevdet.model.config import ModelConfig

@@ -32,7 +32,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.data.loading.batch import CameraGeometry
 from polarbevdet.model.heads.losses import (box_iou_giou, clamped_sigmoid, gaussian_focal_loss,
                                             quality_focal_loss, xyxy_to_cxcywh)
 from polarbevdet.model.heads.matching import MatchCosts, hungarian_match, match_cost

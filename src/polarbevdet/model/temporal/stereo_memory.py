@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import torch
 
-from polarbevdet.data.batch import CameraGeometry
+from polarbevdet.data.loading.batch import CameraGeometry
 
 STEREO_KEYS = ("features", "pix_T_cam", "post_T_img", "bev_T_cam", "global_T_bev")
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from polarbevdet.data.records import CameraRecord, LidarRecord
+from polarbevdet.data.infofiles.records import CameraRecord, LidarRecord
 from polarbevdet.geometry.transforms import invert_transform, transform_points
 
 MIN_DEPTH = 1e-3  # points closer than this (or behind the camera) never project

@@ -22,7 +22,7 @@ import re
 from pathlib import Path
 from typing import Any, Sequence
 
-from polarbevdet.data.tables import NuScenesTables, read_json_file
+from polarbevdet.data.nuscenes.tables import NuScenesTables, read_json_file
 from polarbevdet.errors import UserError
 from polarbevdet.resources import load_resource_json
 

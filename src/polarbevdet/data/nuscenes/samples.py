@@ -5,14 +5,14 @@ For each key-frame sample of the chosen scenes (sample-table order):
   `sample['data']`: the key-frame record of each channel; if a channel has several, the last in table order);
 - the calibration (`calibrated_sensor`: sensor -> ego, intrinsics) and the ego pose of *each* record at
   its own timestamp (`ego_pose`), as `nusc.get_sample_data` uses them;
-- the GT of the 10 detection classes from `polarbevdet.data.annotations` (the one implementation of the
+- the GT of the 10 detection classes from `polarbevdet.data.nuscenes.annotations` (the one implementation of the
   category mapping, attributes and the devkit velocity rule, shared with the metric), moved into the key
   frame's ego frame: centre `R^T (c - t)`, yaw of the box's +x axis in ego, velocity rotated by `R^T`
   (as mmdetection3d's converter and the devkit's `Box.rotate` do).
 
 Everything per record is gathered in one pass over each table, then converted with vectorised numpy
 (quaternions -> matrices for all poses and boxes at once) into the info columns (`load_sample_columns`,
-`polarbevdet.data.info_columns`), which `prepare-data` writes as they are; `load_samples` builds the records as
+`polarbevdet.data.infofiles.info_columns`), which `prepare-data` writes as they are; `load_samples` builds the records as
 read-only views into them.
 File names are checked lexically (`tables.check_relative_name`) and, with `check_files`, for existence.
 """
@@ -28,16 +28,16 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from polarbevdet.data.annotations import load_annotations_flat
+from polarbevdet.data.nuscenes.annotations import load_annotations_flat
 
 if TYPE_CHECKING:  # the columnar fast path is optional
-    from polarbevdet.data.annotation_columns import AnnotationColumns
-from polarbevdet.data.info_columns import (NUM_CAMERAS, CodedAnnotations, InfoColumns, RecordBuilder, bytes_array,
+    from polarbevdet.data.nuscenes.fast.annotation_columns import AnnotationColumns
+from polarbevdet.data.infofiles.info_columns import (NUM_CAMERAS, CodedAnnotations, InfoColumns, RecordBuilder, bytes_array,
                                           decode, scatter_cameras, trimmed_bytes)
-from polarbevdet.data.records import SampleRecord
-from polarbevdet.data.selection import (MAX_MISSING_LISTED, NUM_SLOTS, KeyFrames, RecordNames, Selection, float_rows,
+from polarbevdet.data.infofiles.records import SampleRecord
+from polarbevdet.data.nuscenes.selection import (MAX_MISSING_LISTED, NUM_SLOTS, KeyFrames, RecordNames, Selection, float_rows,
                                        reference_key_frames, select_samples)
-from polarbevdet.data.tables import NuScenesTables, gc_paused
+from polarbevdet.data.nuscenes.tables import NuScenesTables, gc_paused
 from polarbevdet.errors import UserError
 from polarbevdet.geometry.transforms import quat_to_matrix, quat_x_axis
 from polarbevdet.utils.progress import ProgressSteps

@@ -16,7 +16,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from polarbevdet.data.classes import CAMERA_CHANNELS, CLASS_INDEX
-from polarbevdet.data.records import CameraRecord, GTBoxes, LidarRecord, SampleRecord
+from polarbevdet.data.infofiles.records import CameraRecord, GTBoxes, LidarRecord, SampleRecord
 from polarbevdet.errors import UserError
 
 NUM_CAMERAS = len(CAMERA_CHANNELS)

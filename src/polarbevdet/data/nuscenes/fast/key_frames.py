@@ -26,10 +26,10 @@ from typing import Callable
 import msgspec
 import numpy as np
 
-from polarbevdet.data.annotation_join import KeyIndex, hex_tokens, unique_upper
-from polarbevdet.data.selection import NUM_SLOTS, KeyFrames, Selection
-from polarbevdet.data.table_text import TableText, chunk, chunk_bounds, hex_keys
-from polarbevdet.data.tables import NuScenesTables, all_plain_relative
+from polarbevdet.data.nuscenes.fast.annotation_join import KeyIndex, hex_tokens, unique_upper
+from polarbevdet.data.nuscenes.selection import NUM_SLOTS, KeyFrames, Selection
+from polarbevdet.data.nuscenes.fast.table_text import TableText, chunk, chunk_bounds, hex_keys
+from polarbevdet.data.nuscenes.tables import NuScenesTables, all_plain_relative
 
 SAMPLE_DATA_FIELDS = ("token", "sample_token", "ego_pose_token", "calibrated_sensor_token", "timestamp", "fileformat",
                       "is_key_frame", "height", "width", "filename", "prev", "next")

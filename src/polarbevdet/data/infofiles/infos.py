@@ -22,9 +22,9 @@ from typing import Any, Iterator, Sequence, overload
 import numpy as np
 
 from polarbevdet.data.classes import CAMERA_CHANNELS, DETECTION_CLASSES
-from polarbevdet.data.info_columns import SCHEMA, InfoColumns, RecordBuilder, columns_from_records
-from polarbevdet.data.records import GTBoxes, SampleRecord
-from polarbevdet.data.tables import gc_paused
+from polarbevdet.data.infofiles.info_columns import SCHEMA, InfoColumns, RecordBuilder, columns_from_records
+from polarbevdet.data.infofiles.records import GTBoxes, SampleRecord
+from polarbevdet.data.nuscenes.tables import gc_paused
 from polarbevdet.errors import UserError
 from polarbevdet.utils import strict_json
 from polarbevdet.utils.atomic import atomic_path

@@ -22,7 +22,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from polarbevdet.data.table_text import LBRACKET, NIBBLE, RBRACKET, TableText, packed_keys, skip_space
+from polarbevdet.data.nuscenes.fast.table_text import LBRACKET, NIBBLE, RBRACKET, TableText, packed_keys, skip_space
 
 FIELDS = ("token", "sample_token", "instance_token", "visibility_token", "attribute_tokens", "translation", "size",
           "rotation", "prev", "next", "num_lidar_pts", "num_radar_pts")

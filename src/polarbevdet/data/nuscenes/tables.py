@@ -4,7 +4,7 @@ This is the only place that parses the tables. It does not import torch, so that
 from the tables) starts fast. Every reference that callers follow goes through `NuScenesTables.get`, which
 turns a dangling token into a one-line `UserError` naming the table, the token and the field it came from.
 
-Tables are parsed lazily, on first use, strictly (`polarbevdet.data.table_schema`: the JSON type of every
+Tables are parsed lazily, on first use, strictly (`polarbevdet.data.nuscenes.table_schema`: the JSON type of every
 schema field at every level, repeated keys, nesting; msgspec under the schema, else orjson / json).
 """
 
@@ -19,7 +19,7 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from polarbevdet.data.classes import TABLE_NAMES
-from polarbevdet.data.table_schema import decode_table
+from polarbevdet.data.nuscenes.table_schema import decode_table
 from polarbevdet.errors import UserError
 from polarbevdet.utils import strict_json
 

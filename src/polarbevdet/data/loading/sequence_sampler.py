@@ -3,7 +3,7 @@
 A temporal model keeps one memory entry per batch slot (`model.temporal.TemporalMemory`), so batch position b
 of consecutive batches must hold consecutive frames of one sequence, and a new sequence must say so
 (`SampleKey.sequence_start`, which resets that slot's memory). Batches are lists of
-`polarbevdet.data.dataset.SampleKey(index, epoch, sequence_start)`.
+`polarbevdet.data.loading.dataset.SampleKey(index, epoch, sequence_start)`.
 
 Sequences (`find_sequences`): the samples of one scene ordered by timestamp and cut wherever the `prev`/`next`
 links of two consecutive samples do not point at each other (a sample missing from the split, or a scene
@@ -44,8 +44,8 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from polarbevdet.data.dataset import SampleKey
-from polarbevdet.data.records import SampleRecord
+from polarbevdet.data.loading.dataset import SampleKey
+from polarbevdet.data.infofiles.records import SampleRecord
 
 SEQUENCE_STREAM = 0x5E9  # separates the sequence-plan stream from the augmentation streams (seed, epoch, index)
 

@@ -1,23 +1,23 @@
 """Detection dataset: `SampleRecord`s -> augmented images, exact camera geometry, BEV-frame GT, LiDAR depth.
 
 `DetectionDataset(samples, dataroot=..., cfg=..., train=...)[key]` is a `DetectionItem`; `collate(items)` stacks
-items into a `polarbevdet.data.batch.Batch`. Per sample (docs/conventions.md for the frames):
+items into a `polarbevdet.data.loading.batch.Batch`. Per sample (docs/conventions.md for the frames):
 1. keyego_T_cam of every camera (its own ego pose at its own timestamp, then the key frame's ego);
 2. origin shift c = mean xy of the six camera positions (`data.align_camera_center`, facts §9.1) and a
    BDA draw (train only) -> bev_T_ego = BDA · T(-c), bev_T_cam = bev_T_ego · keyego_T_cam,
    ego_T_bev = bev_T_ego⁻¹ (BDA scales and mirrors, so this is a general inverse);
 3. per camera an image augmentation draw (train) or the test-time resize + bottom crop -> post_T_img and
-   the warped image (`polarbevdet.data.augment`), normalised with `data.mean` / `data.std` (RGB, 0-255);
+   the warped image (`polarbevdet.data.loading.augment`), normalised with `data.mean` / `data.std` (RGB, 0-255);
 4. GT boxes (M, 9) = x, y, z, l, w, h, yaw, vx, vy: key ego -> BEV via `transform_boxes`; boxes without
    LiDAR/radar points are dropped (`data.filter_empty_gt`, as the authors' infos), then those whose BEV
    centre lies outside `data.gt_xy_range` (the authors' ObjectRangeFilter, after BDA). Unknown (NaN)
    velocities stay NaN: the head treats non-finite regression targets as unknown (`data.nan_velocity=
    "ignore"`); with "zero" a box whose vx is NaN gets velocity (0, 0), as the authors' data pipeline;
 5. LiDAR depth targets (train, or `with_depth=True`): min depth per stride-16 cell of each augmented
-   image (`polarbevdet.data.depth_target`), restricted to the depth bins' range.
+   image (`polarbevdet.data.loading.depth_target`), restricted to the depth bins' range.
 
 Keys and randomness: a key is a `SampleKey(index, epoch, sequence_start)` (what the samplers of
-`polarbevdet.data.samplers` yield) or a plain index (epoch = `self.epoch`, set by `set_epoch`). Item i of
+`polarbevdet.data.loading.samplers` yield) or a plain index (epoch = `self.epoch`, set by `set_epoch`). Item i of
 epoch e draws from `numpy.random.default_rng((seed, e, i))`, so a run is reproducible regardless of worker
 count or order, and the epoch travels with the key: persistent DataLoader workers, which hold their own
 copy of the dataset, still see each epoch's augmentation. `sequence_start` marks the first frame of a
@@ -34,7 +34,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import torch
 
-from polarbevdet.data.augment import (
+from polarbevdet.data.loading.augment import (
     BDAParams,
     bev_T_ego_matrix,
     camera_center,
@@ -44,12 +44,12 @@ from polarbevdet.data.augment import (
     transform_boxes,
     warp_image,
 )
-from polarbevdet.data.batch import Batch, CameraGeometry
+from polarbevdet.data.loading.batch import Batch, CameraGeometry
 from polarbevdet.data.classes import CAMERA_CHANNELS
-from polarbevdet.data.decoded_cache import DecodedCache
-from polarbevdet.data.depth_target import depth_map, lidar_to_camera
-from polarbevdet.data.records import SampleRecord
-from polarbevdet.data.sensor_io import read_image_rgb, read_lidar_points
+from polarbevdet.data.loading.decoded_cache import DecodedCache
+from polarbevdet.data.loading.depth_target import depth_map, lidar_to_camera
+from polarbevdet.data.infofiles.records import SampleRecord
+from polarbevdet.data.loading.sensor_io import read_image_rgb, read_lidar_points
 from polarbevdet.errors import UserError
 
 
@@ -143,7 +143,7 @@ class DetectionDataset(torch.utils.data.Dataset):
     ) -> None:
         """`cfg` is a `ModelConfig`; `with_depth` defaults to `train` (LiDAR is only read for depth targets);
         `cache_mib` > 0 keeps up to that many MiB of warped images and depth maps whose augmentation repeats
-        (`polarbevdet.data.decoded_cache`: identical values, less data-worker CPU)."""
+        (`polarbevdet.data.loading.decoded_cache`: identical values, less data-worker CPU)."""
         self.samples = list(samples)
         self.cache = DecodedCache(max_bytes=int(cache_mib * 2**20)) if cache_mib > 0 else None
         self.dataroot = Path(dataroot)

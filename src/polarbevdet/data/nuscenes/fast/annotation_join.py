@@ -16,11 +16,11 @@ from typing import Any
 
 import numpy as np
 
-from polarbevdet.data.table_text import NIBBLE, hex_keys
-from polarbevdet.data.annotations import RACK, instance_classes
+from polarbevdet.data.nuscenes.fast.table_text import NIBBLE, hex_keys
+from polarbevdet.data.nuscenes.annotations import RACK, instance_classes
 from polarbevdet.data.classes import ATTRIBUTE_SET, DETECTION_CLASSES
-from polarbevdet.data.info_columns import bytes_array
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.infofiles.info_columns import bytes_array
+from polarbevdet.data.nuscenes.tables import NuScenesTables
 from polarbevdet.errors import UserError
 
 RACK_LABEL = -2  # label of a bicycle rack

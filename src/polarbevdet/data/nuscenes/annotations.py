@@ -13,7 +13,7 @@ Rules (spec `nuscenes_detection_eval.md` §2, as nuscenes-devkit 1.2.0 `load_gt`
   one-sided limit 1.5 s; strictly larger time difference -> NaN; neither -> NaN), x and y only;
 - order: within a sample, the order of the `sample_annotation` table (the devkit's `sample['anns']`).
 
-Fast path (module `polarbevdet.data.annotation_columns`, used by `prepare-data`): a well-formed
+Fast path (module `polarbevdet.data.nuscenes.fast.annotation_columns`, used by `prepare-data`): a well-formed
 `sample_annotation` table is decoded into slotted structs under a strict schema and turned into columns for
 the whole table (prev/next linked through sorted numeric keys of the hex tokens, velocities by the same
 `devkit_velocity` below); anything the schema or the checks do not accept sends the caller to the general path
@@ -32,7 +32,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from polarbevdet.data.classes import ATTRIBUTE_SET, BICYCLE_RACK_CATEGORY, CATEGORY_TO_DETECTION
-from polarbevdet.data.tables import NuScenesTables
+from polarbevdet.data.nuscenes.tables import NuScenesTables
 from polarbevdet.errors import UserError
 
 # devkit `box_velocity(max_time_diff=1.5)`; doubled for a centred difference.

@@ -1,6 +1,6 @@
 """Fast path of the GT annotations for `prepare-data`: the whole `sample_annotation` table as columns.
 
-`polarbevdet.data.annotations` is the reference (general path: any table, one-line errors for every malformed
+`polarbevdet.data.nuscenes.annotations` is the reference (general path: any table, one-line errors for every malformed
 record). This module accelerates well-formed tables: `annotation_parse.decode_part` turns each chunk of the JSON
 text into numpy columns (tokens as bytes, no Python string per token) and `annotation_join.AnnotationJoin` joins
 it to the small tables (sample rows, instance classes, attribute names: sorted numeric keys of the hex tokens)
@@ -25,13 +25,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-from polarbevdet.data.annotation_join import RACK_LABEL, AnnotationJoin, KeyIndex, unique_upper
-from polarbevdet.data.annotation_parse import decode_part
-from polarbevdet.data.annotations import FlatAnnotations, devkit_velocity
+from polarbevdet.data.nuscenes.fast.annotation_join import RACK_LABEL, AnnotationJoin, KeyIndex, unique_upper
+from polarbevdet.data.nuscenes.fast.annotation_parse import decode_part
+from polarbevdet.data.nuscenes.annotations import FlatAnnotations, devkit_velocity
 from polarbevdet.data.classes import DETECTION_CLASSES
-from polarbevdet.data.info_columns import decode, trimmed_bytes
-from polarbevdet.data.table_text import chunk, chunk_bounds
-from polarbevdet.data.tables import NuScenesTables, gc_paused
+from polarbevdet.data.infofiles.info_columns import decode, trimmed_bytes
+from polarbevdet.data.nuscenes.fast.table_text import chunk, chunk_bounds
+from polarbevdet.data.nuscenes.tables import NuScenesTables, gc_paused
 from polarbevdet.utils.forked import SharedBuffer, fork_allowed, kill_child, receive_message, send_message, spawn
 
 

@@ -22,15 +22,15 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from polarbevdet.data.annotation_columns import AnnotationColumnsLoader
+from polarbevdet.data.nuscenes.fast.annotation_columns import AnnotationColumnsLoader
 from polarbevdet.data.classes import DETECTION_CLASSES, TABLE_NAMES
-from polarbevdet.data.info_columns import InfoColumns
-from polarbevdet.data.infos import InfoWriter, info_path
-from polarbevdet.data.key_frames import KeyFrameTables, ego_pose_columns
-from polarbevdet.data.records import SampleRecord
-from polarbevdet.data.samples import gt_arrays, sample_arrays
-from polarbevdet.data.splits import resolve_split_scenes
-from polarbevdet.data.tables import NuScenesTables, gc_paused
+from polarbevdet.data.infofiles.info_columns import InfoColumns
+from polarbevdet.data.infofiles.infos import InfoWriter, info_path
+from polarbevdet.data.nuscenes.fast.key_frames import KeyFrameTables, ego_pose_columns
+from polarbevdet.data.infofiles.records import SampleRecord
+from polarbevdet.data.nuscenes.samples import gt_arrays, sample_arrays
+from polarbevdet.data.nuscenes.splits import resolve_split_scenes
+from polarbevdet.data.nuscenes.tables import NuScenesTables, gc_paused
 from polarbevdet.errors import UserError
 from polarbevdet.utils.atomic import write_json_atomic
 from polarbevdet.utils.outdir import OutputFolder

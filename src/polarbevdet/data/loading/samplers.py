@@ -1,6 +1,6 @@
 """Batch samplers for single-frame training and for inference: lists of `SampleKey`, deterministic, resumable.
 
-A batch sampler here yields whole batches (lists of `polarbevdet.data.dataset.SampleKey`) for a span of
+A batch sampler here yields whole batches (lists of `polarbevdet.data.loading.dataset.SampleKey`) for a span of
 epochs, starting at any (epoch, batch) position, so that a resumed run sees exactly the batches an
 uninterrupted run would have seen. The key carries the epoch, so the dataset's augmentation draw
 (`default_rng((seed, epoch, index))`) is right in every DataLoader worker, persistent or not.
@@ -23,7 +23,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from polarbevdet.data.dataset import SampleKey
+from polarbevdet.data.loading.dataset import SampleKey
 
 ORDER_STREAM = 0x5EED  # separates the order stream from the augmentation streams (seed, epoch, index)
 

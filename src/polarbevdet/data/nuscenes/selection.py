@@ -18,8 +18,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from polarbevdet.data.classes import CAMERA_CHANNELS, LIDAR_CHANNEL
-from polarbevdet.data.info_columns import bytes_array
-from polarbevdet.data.tables import NuScenesTables, all_plain_relative, check_relative_name
+from polarbevdet.data.infofiles.info_columns import bytes_array
+from polarbevdet.data.nuscenes.tables import NuScenesTables, all_plain_relative, check_relative_name
 from polarbevdet.errors import UserError
 
 SENSOR_SLOTS: tuple[str, ...] = (LIDAR_CHANNEL, *CAMERA_CHANNELS)  # slot 0 = lidar, 1..6 = cameras
