@@ -16,8 +16,8 @@ def run_checkpoint_eval(*, checkpoint: str, infos: str | None, dataroot: str | N
                         config: str | None, batch_size: int, format_only: bool, use_ema: bool, revolve_step: int,
                         device: str | None, revolve_mode: str = "rig") -> None:
     from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
-    from polarbevdet.engine.checkpoint import resolve_checkpoint
-    from polarbevdet.engine.distributed import resolve_device
+    from polarbevdet.checkpoint import resolve_checkpoint
+    from polarbevdet.utils.device import resolve_device
     from polarbevdet.eval.config import DetectionConfig
     from polarbevdet.eval.distance import parse_distance_bins
     from polarbevdet.eval.report import print_report, write_report

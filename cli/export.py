@@ -47,7 +47,7 @@ def register(app: typer.Typer) -> None:
         from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
         from polarbevdet.deploy.export import check_export_options, export_checkpoint
         from polarbevdet.deploy.extra import require
-        from polarbevdet.engine.checkpoint import resolve_checkpoint
+        from polarbevdet.checkpoint import resolve_checkpoint
         from polarbevdet.errors import UserError
         from polarbevdet.utils.outdir import OutputFolder
 

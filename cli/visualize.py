@@ -80,8 +80,8 @@ def register(app: typer.Typer) -> None:
         folder = OutputFolder(out, command="visualize", inputs=inputs)  # validates --out before any work
         ckpt, model_config = None, None
         if checkpoint is not None:
-            from polarbevdet.engine.checkpoint import resolve_checkpoint
-            from polarbevdet.engine.distributed import resolve_device
+            from polarbevdet.checkpoint import resolve_checkpoint
+            from polarbevdet.utils.device import resolve_device
 
             resolve_device(device)
             ckpt = resolve_checkpoint(checkpoint)  # a missing or corrupt checkpoint: one line, nothing written

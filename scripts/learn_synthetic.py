@@ -175,7 +175,7 @@ def zero_velocity_vel_err(out: Path, world) -> float:
 
 
 def curve(run: Path, world, out: Path) -> list[dict]:
-    from polarbevdet.engine.checkpoint import list_checkpoints
+    from polarbevdet.checkpoint import list_checkpoints
 
     metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     points = []

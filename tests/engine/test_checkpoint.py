@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from polarbevdet.engine.checkpoint import (capture_rng, checkpoint_name, list_checkpoints, load_checkpoint,
+from polarbevdet.checkpoint import (capture_rng, checkpoint_name, list_checkpoints, load_checkpoint,
                                            newest_valid_checkpoint, prune_checkpoints, resolve_checkpoint,
                                            restore_rng, save_checkpoint)
 from polarbevdet.errors import UserError

@@ -47,7 +47,7 @@ HEATMAP_GAIN = 12.0  # the final heatmap conv × this: logits spread over severa
 def noisy_checkpoint(*, preset: str, work: Path, sets: tuple[str, ...] = (), seed: int = 0,
                      gain: float | None = None) -> Path:
     """A checkpoint file of `preset` (with `sets` overrides, `image_encoder.pretrained=none`) and noisy weights."""
-    from polarbevdet.engine.checkpoint import save_checkpoint
+    from polarbevdet.checkpoint import save_checkpoint
     from polarbevdet.model.config import apply_overrides, config_to_json, get_preset
     from polarbevdet.model.detector import build_model
 

@@ -115,7 +115,7 @@ def predict_records(*, checkpoint, records: Sequence[SampleRecord], dataroot: st
     first drawn frame) -> the nuScenes results JSON `out_path`."""
     import torch
 
-    from polarbevdet.engine.distributed import resolve_device
+    from polarbevdet.utils.device import resolve_device
     from polarbevdet.inference.predict import load_model_for_inference, predict_to_results
 
     dev = resolve_device(device)

@@ -39,7 +39,7 @@ class CheckpointInput:
 
     name: str
     path: Path  # as given (a file or a run directory)
-    checkpoint: Any = None  # polarbevdet.engine.checkpoint.Checkpoint (None until loaded)
+    checkpoint: Any = None  # polarbevdet.checkpoint.Checkpoint (None until loaded)
     model_config: Any = None  # its polarbevdet.model.config.ModelConfig
 
     @property
@@ -63,7 +63,7 @@ class SplitRun:
 
     def check(self) -> Path:
         """Validate before any slow work; returns the info file of the split."""
-        from polarbevdet.engine.distributed import resolve_device
+        from polarbevdet.utils.device import resolve_device
         from polarbevdet.inference.predict import resolve_split_infos
 
         if self.batch_size <= 0:
@@ -95,7 +95,7 @@ def checkpoint_input(spec: str, *, option: str = "--checkpoint", load: bool = Tr
 
 def load_checkpoint_input(c: CheckpointInput, *, option: str = "--checkpoint") -> CheckpointInput:
     """Load `c.path` (`weights_only=True`) and its model config into `c`."""
-    from polarbevdet.engine.checkpoint import resolve_checkpoint
+    from polarbevdet.checkpoint import resolve_checkpoint
 
     try:
         c.checkpoint = resolve_checkpoint(c.path)

@@ -8,7 +8,7 @@ styles and optionally the lines of a BEV grid (`grid_overlay`: a `PolarGrid`, ev
 GT is green (dashed where the box has no LiDAR/radar point, so the metric ignores it), predictions blue and
 labelled in the BEV with a short class name and their score ("car .82"); GT optionally with its class name.
 
-One projection: wireframes are `polarbevdet.model.heads.targets2d.project_edges` — the code that makes the
+One projection: wireframes are `polarbevdet.geometry.projection.project_edges` — the code that makes the
 2D auxiliary targets — with bev = key ego (`bev_T_cam = keyego_T_cam`), the camera's `pix_T_cam` and the
 display resize as `post_T_img` (`data.augment.resize_matrix`); BEV footprints are the bottom faces of the
 same `cuboid_corners`. A scene also gets an animated GIF of its frames (Pillow, 2 frames/s as the key frames).
@@ -81,7 +81,8 @@ def project_wireframes(boxes: np.ndarray, panels: Sequence[CameraPanel]) -> tupl
     """
     import torch
 
-    from polarbevdet.model.heads.targets2d import project_boxes, project_edges
+    from polarbevdet.geometry.projection import project_edges
+    from polarbevdet.model.heads.targets2d import project_boxes
 
     n, m = len(panels), boxes.shape[0]
     if m == 0 or n == 0:
@@ -102,7 +103,7 @@ def footprints(boxes: np.ndarray) -> np.ndarray:
     """Ego boxes (M, 7) -> (M, 4, 2) BEV corners: the bottom face of `cuboid_corners` (front edge = 3 -> 0)."""
     import torch
 
-    from polarbevdet.model.heads.targets2d import cuboid_corners
+    from polarbevdet.geometry.projection import cuboid_corners
 
     if boxes.shape[0] == 0:
         return np.zeros((0, 4, 2))

@@ -60,7 +60,7 @@ def build_train_request(*, preset: str | None, overrides: Sequence[str], recipe:
                         device: str | None, resume: bool, command: list[str],
                         init_from: Path | None = None, eval_options: dict | None = None) -> TrainRequest:
     from polarbevdet.data.nuscenes.dataroot import default_dataroot
-    from polarbevdet.engine.distributed import resolve_device
+    from polarbevdet.utils.device import resolve_device
     from polarbevdet.model.config import apply_overrides, get_preset
 
     run = RunDir(run_dir)  # a file / under a file / unwritable: error before anything else
@@ -80,7 +80,7 @@ def build_train_request(*, preset: str | None, overrides: Sequence[str], recipe:
         if resume:
             raise UserError("--init-from starts a new run from other weights; --resume continues a run (its config.json "
                             "names the weights it started from): give one of them")
-        from polarbevdet.engine.checkpoint import resolve_checkpoint
+        from polarbevdet.checkpoint import resolve_checkpoint
 
         resolve_checkpoint(init_from)  # a missing or torn checkpoint: one line before anything else
     stored = run.read_config() if resume else None

@@ -15,7 +15,7 @@ from datetime import timedelta
 import torch
 import torch.distributed as dist
 
-from polarbevdet.errors import UserError
+from polarbevdet.utils.device import resolve_device
 
 
 @dataclass(frozen=True)
@@ -53,21 +53,6 @@ class DistContext:
     def barrier(self) -> None:
         if self.distributed:
             dist.barrier()
-
-
-def resolve_device(name: str | None) -> torch.device:
-    """'cpu', 'cuda', 'cuda:1' or None (cuda when available)."""
-    if name is None or name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise UserError(f"--device {name!r}: expected cpu, cuda or cuda:N") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"--device {name}: CUDA is not available in this torch build / on this machine")
-    if device.type not in ("cpu", "cuda"):
-        raise UserError(f"--device {name!r}: expected cpu, cuda or cuda:N")
-    return device
 
 
 def init_distributed(device_name: str | None) -> DistContext:

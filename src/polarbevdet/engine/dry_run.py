@@ -15,7 +15,8 @@ from typing import Any
 
 import torch
 
-from polarbevdet.engine.distributed import DistContext, resolve_device
+from polarbevdet.engine.distributed import DistContext
+from polarbevdet.utils.device import resolve_device
 from polarbevdet.engine.rundir import DRY_RUN_NAME, RunDir
 from polarbevdet.errors import UserError
 

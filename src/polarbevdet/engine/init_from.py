@@ -17,7 +17,7 @@ from torch import nn
 
 def init_weights_from(model: nn.Module, path: str | os.PathLike) -> dict[str, Any]:
     """Load the weights of checkpoint `path` (a file or a run directory) into `model`; the record for config.json."""
-    from polarbevdet.engine.checkpoint import resolve_checkpoint
+    from polarbevdet.checkpoint import resolve_checkpoint
     from polarbevdet.model.weights import load_weights
 
     ckpt = resolve_checkpoint(path, map_location="cpu")

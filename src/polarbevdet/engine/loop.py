@@ -20,7 +20,7 @@ from typing import Any
 
 import torch
 
-from polarbevdet.engine.checkpoint import Checkpoint, newest_valid_checkpoint
+from polarbevdet.checkpoint import Checkpoint, newest_valid_checkpoint
 from polarbevdet.engine.config import (TrainConfig, learning_rate, run_length_text, total_batch, total_steps,
                                        train_config_to_dict)
 from polarbevdet.engine.distributed import DistContext, init_distributed, shutdown_distributed

@@ -109,7 +109,7 @@ class PeriodicEvaluator:
         """Evaluate `checkpoint` (RNG states kept); the metrics.jsonl record; best.pt updated when it is the best."""
         import torch
 
-        from polarbevdet.engine.checkpoint import capture_rng, restore_rng
+        from polarbevdet.checkpoint import capture_rng, restore_rng
         from polarbevdet.eval.report import write_report
         from polarbevdet.inference.evaluate_checkpoint import evaluate_checkpoint
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from polarbevdet.engine.checkpoint import (Checkpoint, capture_rng, checkpoint_name, prune_checkpoints, restore_rng,
+from polarbevdet.checkpoint import (Checkpoint, capture_rng, checkpoint_name, prune_checkpoints, restore_rng,
                                            save_checkpoint)
 from polarbevdet.engine.config import TrainConfig, train_config_to_dict
 from polarbevdet.engine.distributed import DistContext

@@ -81,7 +81,7 @@ def evaluate_checkpoint(
     """Inference of `checkpoint` on `split` into out_dir/results_name, then the metric (not with format_only).
     revolve_step K > 0: the revolving test (`inference.revolve`; `revolve_mode` "rig" or "slots")."""
     from polarbevdet.data.infofiles.infos import load_infos
-    from polarbevdet.engine.distributed import resolve_device
+    from polarbevdet.utils.device import resolve_device
     from polarbevdet.eval.evaluate import evaluate_results
 
     dev = resolve_device(device)

@@ -74,7 +74,7 @@ def load_model_for_inference(checkpoint: "str | os.PathLike | Checkpoint", *, de
     """(model in eval mode on `device`, its ModelConfig, the Checkpoint); `checkpoint` may be already loaded."""
     import dataclasses
 
-    from polarbevdet.engine.checkpoint import Checkpoint, resolve_checkpoint
+    from polarbevdet.checkpoint import Checkpoint, resolve_checkpoint
     from polarbevdet.model.detector import build_model
 
     ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else resolve_checkpoint(checkpoint, map_location="cpu")

@@ -36,6 +36,7 @@ import torch
 from torch import Tensor
 
 from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
+from polarbevdet.geometry.projection import bev_corners
 from polarbevdet.model.heads.box_coder import BoxTargets, wrap_angle
 
 
@@ -67,18 +68,6 @@ def footprint_cells(boxes: Tensor, grid: PolarGrid | CartesianGrid) -> tuple[Ten
     radius = torch.hypot(corners[..., 0], corners[..., 1])  # M, 4
     d_r = radius.amax(dim=1) - radius.amin(dim=1)
     return d_r / grid.radius_step, d_theta / grid.azimuth_step
-
-
-def bev_corners(boxes: Tensor) -> Tensor:
-    """(M, ≥7) boxes -> (M, 4, 2) BEV corners, counter-clockwise from (+l/2, +w/2) (as `box_corners`)."""
-    sx = boxes.new_tensor([1.0, -1.0, -1.0, 1.0]) * 0.5
-    sy = boxes.new_tensor([1.0, 1.0, -1.0, -1.0]) * 0.5
-    lx = boxes[:, 3:4] * sx  # M, 4
-    ly = boxes[:, 4:5] * sy  # M, 4
-    cos, sin = torch.cos(boxes[:, 6:7]), torch.sin(boxes[:, 6:7])
-    x = boxes[:, 0:1] + lx * cos - ly * sin
-    y = boxes[:, 1:2] + lx * sin + ly * cos
-    return torch.stack([x, y], dim=-1)
 
 
 def heatmap_radius(boxes: Tensor, grid: PolarGrid | CartesianGrid, *, min_overlap: float = 0.1,

@@ -31,10 +31,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from polarbevdet.model.heads.heatmap import bev_corners
+from polarbevdet.geometry.projection import apply_homogeneous, cam_to_pixels, project_edges
 
-# the 12 cuboid edges over the 8 corners: bottom 0-3, top 4-7 (same order as `box_corners`)
-_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
 
 
 @dataclass
@@ -52,63 +50,6 @@ class ImageTargets:
         return int(self.labels.shape[0])
 
 
-def cuboid_corners(boxes: Tensor) -> Tensor:
-    """(M, ≥7) boxes x, y, z, l, w, h, yaw -> (M, 8, 3) corners: bottom face then top face (as `box_corners`)."""
-    xy = bev_corners(boxes)  # M, 4, 2
-    z0 = (boxes[:, 2] - boxes[:, 5] / 2)[:, None, None].expand(-1, 4, 1)
-    z1 = (boxes[:, 2] + boxes[:, 5] / 2)[:, None, None].expand(-1, 4, 1)
-    return torch.cat([torch.cat([xy, z0], -1), torch.cat([xy, z1], -1)], dim=1)
-
-
-def _apply(m: Tensor, p: Tensor) -> Tensor:
-    """Homogeneous map: m (N, k+1, k+1) on points p (N, ..., k) -> (N, ..., k) (no perspective divide)."""
-    k = p.shape[-1]
-    shape = p.shape
-    flat = p.reshape(shape[0], -1, k)
-    out = flat @ m[:, :k, :k].transpose(1, 2) + m[:, None, :k, k]
-    return out.reshape(shape)
-
-
-def _pixels(pix_T_cam: Tensor, post_T_img: Tensor, p_cam: Tensor) -> Tensor:
-    """Camera points (N, ..., 3) with z > 0 -> augmented-image pixels (N, ..., 2)."""
-    shape = p_cam.shape
-    flat = p_cam.reshape(shape[0], -1, 3)
-    uvw = flat @ pix_T_cam.transpose(1, 2)  # N, P, 3
-    uv1 = torch.cat([uvw[..., :2] / uvw[..., 2:3], torch.ones_like(uvw[..., :1])], dim=-1)
-    aug = uv1 @ post_T_img.transpose(1, 2)  # affine: third coordinate stays 1
-    return (aug[..., :2] / aug[..., 2:3]).reshape(shape[:-1] + (2,))
-
-
-def project_edges(boxes: Tensor, *, bev_T_cam: Tensor, pix_T_cam: Tensor, post_T_img: Tensor,
-                  near: float = 0.1) -> tuple[Tensor, Tensor]:
-    """The 12 cuboid edges of boxes (M, ≥7) in BEV, projected into N cameras (float64).
-
-    Each edge is clipped to the half-space z_cam ≥ `near` first (module docstring). Returns
-    uv (N, M, 12, 2, 2): the clipped end points in augmented-image pixels (dummies where not visible), and
-    visible (N, M, 12) bool: the edge has a part in front of the camera. The one projection of GT boxes
-    into images: the 2D targets (`project_boxes`) and `polarbevdet.analysis.visualize` both use it.
-    """
-    dtype = torch.float64  # geometry in float64 (it is tiny): no rounding at 1600 px
-    boxes = boxes.to(dtype)
-    n_cam, m = bev_T_cam.shape[0], boxes.shape[0]
-    cam_T_bev = torch.linalg.inv(bev_T_cam.to(dtype))  # N, 4, 4
-    k, post = pix_T_cam.to(dtype), post_T_img.to(dtype)
-    corners = cuboid_corners(boxes)  # M, 8, 3
-    c_cam = _apply(cam_T_bev, corners[None].expand(n_cam, m, 8, 3))  # N, M, 8, 3
-    e0 = torch.as_tensor([e[0] for e in _EDGES], device=boxes.device)
-    e1 = torch.as_tensor([e[1] for e in _EDGES], device=boxes.device)
-    p0, p1 = c_cam[:, :, e0], c_cam[:, :, e1]  # N, M, 12, 3
-    z0, z1 = p0[..., 2:3], p1[..., 2:3]
-    t = ((near - z0) / torch.where((z1 - z0).abs() > 1e-12, z1 - z0, torch.ones_like(z0))).clamp(0, 1)
-    cut = p0 + t * (p1 - p0)  # the edge's crossing of z = near (where it crosses)
-    q0 = torch.where(z0 >= near, p0, cut)
-    q1 = torch.where(z1 >= near, p1, cut)
-    vis = ((z0 >= near) | (z1 >= near))[..., 0]  # N, M, 12  edge has a part in front
-    pts = torch.stack([q0, q1], dim=3)  # N, M, 12, 2, 3
-    pts = torch.where(vis[..., None, None], pts, pts.new_tensor([0.0, 0.0, 1.0]).expand_as(pts))  # dummy
-    return _pixels(k, post, pts), vis  # N, M, 12, 2, 2 ; N, M, 12
-
-
 def project_boxes(boxes: Tensor, labels: Tensor, *, bev_T_cam: Tensor, pix_T_cam: Tensor, post_T_img: Tensor,
                   image_size: tuple[int, int], min_size: float = 2.0, near: float = 0.1,
                   min_visible: float = 0.0, occlusion_stride: int = 8,
@@ -120,7 +61,7 @@ def project_boxes(boxes: Tensor, labels: Tensor, *, bev_T_cam: Tensor, pix_T_cam
     boxes = boxes.to(dtype)
     cam_T_bev = torch.linalg.inv(bev_T_cam.to(dtype))  # N, 4, 4
     k, post = pix_T_cam.to(dtype), post_T_img.to(dtype)
-    centre_cam = _apply(cam_T_bev, boxes[None, :, :3].expand(n_cam, m, 3))  # N, M, 3
+    centre_cam = apply_homogeneous(cam_T_bev, boxes[None, :, :3].expand(n_cam, m, 3))  # N, M, 3
     edges_uv, vis = project_edges(boxes, bev_T_cam=bev_T_cam, pix_T_cam=pix_T_cam, post_T_img=post_T_img,
                                   near=near)
     uv = edges_uv.reshape(n_cam, m, 24, 2)  # N, M, 24, 2
@@ -132,7 +73,7 @@ def project_boxes(boxes: Tensor, labels: Tensor, *, bev_T_cam: Tensor, pix_T_cam
     x1, y1 = hi[..., 0].clamp(-0.5, w - 0.5), hi[..., 1].clamp(-0.5, h - 0.5)
     front = centre_cam[..., 2] >= near  # N, M
     safe_c = torch.where(front[..., None], centre_cam, centre_cam.new_tensor([0.0, 0.0, 1.0]))
-    centre_uv = _pixels(k, post, safe_c)  # N, M, 2
+    centre_uv = cam_to_pixels(k, post, safe_c)  # N, M, 2
     keep = front & ok.any(dim=2) & (x1 - x0 >= min_size) & (y1 - y0 >= min_size)
     box2d = torch.stack([x0, y0, x1, y1], dim=-1)  # N, M, 4
     cu, cv = centre_uv[..., 0], centre_uv[..., 1]

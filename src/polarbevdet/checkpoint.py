@@ -65,13 +65,6 @@ class Checkpoint:
         except UserError as exc:
             raise UserError(f"{self.path}: its model config does not load in this polarbevdet ({exc})") from None
 
-    def train_config(self):
-        from polarbevdet.engine.config import train_config_from_dict
-        from polarbevdet.utils.strict_json import loads
-
-        text = self.payload.get("train_config")
-        return None if text is None else train_config_from_dict(loads(text, source=f"{self.path} train_config"))
-
     def weights(self, *, ema: bool = True) -> dict[str, torch.Tensor]:
         """The model weights to evaluate: the EMA average when present and `ema`, else the raw weights."""
         if ema and self.payload.get("ema") is not None:
