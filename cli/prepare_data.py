@@ -27,6 +27,9 @@ def register(app: typer.Typer) -> None:
             None, "--split-file", metavar="FILE", help="JSON object: split name -> list of scene names."),
         tables_only: bool = typer.Option(
             False, "--tables-only", help="do not require sensor files (GT, poses and calibration only)."),
+        reference: bool = typer.Option(
+            False, "--reference", help="read the tables through the reference path (one process, the dict tables) "
+                                       "instead of the fast readers; the files are byte-identical."),
     ) -> None:
         """Convert a nuScenes dataroot into one info file per split and print the per-class summary."""
         from rich.console import Console
@@ -44,7 +47,7 @@ def register(app: typer.Typer) -> None:
         if dataroot is not None and not dataroot.strip():
             raise UserError("--dataroot: expected a folder path, got an empty string")
         root, ver = resolve_dataroot(dataroot, version)
-        summary = run(root, ver, out, splits=splits, split_file=sf, tables_only=tables_only)
+        summary = run(root, ver, out, splits=splits, split_file=sf, tables_only=tables_only, reference=reference)
         for name, s in summary["splits"].items():
             if s["samples"] == 0:
                 print(f"warning: split {name!r} is empty: no key frame of its scenes in {root} ({ver}); "

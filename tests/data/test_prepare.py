@@ -326,3 +326,38 @@ def test_info_writer_abort_leaves_nothing(tmp_path, realgt_minival):
     writer.add(columns.arrays)
     writer.abort()
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("which", ["data_samples", "real_a", "real_b", "realgt_minival"])
+def test_reference_path_writes_byte_identical_info_files(which, tmp_path, request):
+    """`prepare-data --reference` (the dict tables, one process) and the default fast readers write the same bytes."""
+    from conftest import DATA_SAMPLES
+    from polarbevdet_cli.main import main
+
+    root = DATA_SAMPLES if which == "data_samples" else request.getfixturevalue(which)
+    extra = ["--tables-only"] if which == "realgt_minival" else []
+    if which in ("real_a", "real_b", "realgt_minival"):
+        extra += ["--splits", "mini_val"] if which == "realgt_minival" else []
+    fast, ref = tmp_path / "fast", tmp_path / "ref"
+    assert main(["prepare-data", "--dataroot", str(root), "--out", str(fast), *extra]) == 0
+    assert main(["prepare-data", "--dataroot", str(root), "--out", str(ref), "--reference", *extra]) == 0
+    files = sorted(p.name for p in fast.iterdir() if p.name.endswith((".npz", ".json")) and not p.name.startswith("."))
+    assert files and files == sorted(p.name for p in ref.iterdir() if p.name.endswith((".npz", ".json"))
+                                     and not p.name.startswith("."))
+    for name in files:
+        assert (fast / name).read_bytes() == (ref / name).read_bytes(), name
+
+
+def test_reference_path_does_not_touch_the_fast_readers(tmp_path, monkeypatch):
+    from conftest import DATA_SAMPLES
+    from polarbevdet.data.infofiles import prepare
+
+    def refuse(*a, **k):
+        raise AssertionError("the fast readers ran under reference=True")
+
+    monkeypatch.setattr(prepare, "AnnotationColumnsLoader", refuse)
+    monkeypatch.setattr(prepare.KeyFrameTables, "read", refuse)
+    summary = prepare.prepare_data(DATA_SAMPLES, "v1.0-synth", tmp_path / "ref", reference=True)
+    assert summary["splits"]["train"]["samples"] == 12
+    with pytest.raises(AssertionError, match="fast readers ran"):
+        prepare.prepare_data(DATA_SAMPLES, "v1.0-synth", tmp_path / "fast")

@@ -70,22 +70,26 @@ def prepare_data(
     splits: Sequence[str] | str | None = None,
     split_file: str | os.PathLike | None = None,
     tables_only: bool = False,
+    reference: bool = False,
 ) -> dict[str, Any]:
     """Write the info file of each split and `summary.json` to `out`; return the summary.
 
     `splits`: names (list or comma-separated); `split_file`: a JSON `{"name": [scene names]}`; neither ->
     the splits of `<version>/splits.json`, else the official ones of the version. `tables_only` skips the
-    sensor-file check (GT, poses and calibration only; cameras may then be absent from the tables).
+    sensor-file check (GT, poses and calibration only; cameras may then be absent from the tables). `reference`:
+    read every table through the reference path (`data.nuscenes`: the dict tables, one process) instead of the
+    fast text-level readers (`data.nuscenes.fast`); the files are byte-identical either way (tested).
     """
     folder = OutputFolder(out, command="prepare-data", inputs=[p for p in (dataroot, split_file) if p is not None])
     tables = NuScenesTables(dataroot, version)
     # The GT columns of the largest table come from a forked child (or in-process) while the parent reads
     # the other tables; None -> the general path reads sample_annotation itself (and names any problem). The
     # child reads table ego_pose first, while the parent reads sample_data.
-    loader = AnnotationColumnsLoader(dataroot, version, first=partial(ego_pose_columns, tables.table_dir))
+    loader = _ReferencePath() if reference else \
+        AnnotationColumnsLoader(dataroot, version, first=partial(ego_pose_columns, tables.table_dir))
     try:
         # None: the dict tables (and their one-line errors) decide
-        fast = KeyFrameTables.read(tables.table_dir, ego_pose=loader.first)
+        fast = None if reference else KeyFrameTables.read(tables.table_dir, ego_pose=loader.first)
         load_tables_with_progress(tables, skip=("sample_annotation",) + (("sample_data", "ego_pose") if fast else ()))
         split_scenes = resolve_split_scenes(splits, split_file=split_file, version=version, tables=tables)
     except BaseException:
@@ -139,6 +143,17 @@ def prepare_data(
     finally:
         loader.cancel()
     return summary
+
+
+class _ReferencePath:
+    """`prepare_data(reference=True)`'s stand-in for the fast GT loader: no columns, so the reference path reads
+    sample_annotation itself (`data.nuscenes.samples.gt_arrays` with `columns=None`)."""
+
+    def result(self, tables=None) -> None:
+        return None
+
+    def cancel(self) -> None:
+        pass
 
 
 def summary_table(summary: dict[str, Any], title: str = "prepare-data summary"):

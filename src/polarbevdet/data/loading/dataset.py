@@ -144,7 +144,9 @@ class DetectionDataset(torch.utils.data.Dataset):
         """`cfg` is a `ModelConfig`; `with_depth` defaults to `train` (LiDAR is only read for depth targets);
         `cache_mib` > 0 keeps up to that many MiB of warped images and depth maps whose augmentation repeats
         (`polarbevdet.data.loading.decoded_cache`: identical values, less data-worker CPU)."""
-        self.samples = list(samples)
+        # an InfoSet stays lazy (records are built per item from its memory-mapped columns); other sequences are
+        # kept as given
+        self.samples = samples if hasattr(samples, "arrays") and hasattr(samples, "__getitem__") else list(samples)
         self.cache = DecodedCache(max_bytes=int(cache_mib * 2**20)) if cache_mib > 0 else None
         self.dataroot = Path(dataroot)
         self.cfg = cfg
@@ -152,11 +154,21 @@ class DetectionDataset(torch.utils.data.Dataset):
         self.seed = int(seed)
         self.with_depth = self.train if with_depth is None else bool(with_depth)
         self.epoch = 0
-        for rec in self.samples:
-            got = tuple(c.channel for c in rec.cameras)
-            if got != CAMERA_CHANNELS:
-                raise UserError(f"sample {rec.token}: cameras {', '.join(got) or 'none'}; the detector needs "
-                                f"all of {', '.join(CAMERA_CHANNELS)} in that order")
+        present = getattr(self.samples, "arrays", {}).get("cam_present")
+        if present is not None:  # column-wise: an info file's cameras are in CAMERA_CHANNELS order by construction
+            missing = np.flatnonzero(~np.asarray(present).all(axis=1))
+            if len(missing):
+                self._check_cameras(self.samples[int(missing[0])])
+        else:
+            for rec in self.samples:
+                self._check_cameras(rec)
+
+    @staticmethod
+    def _check_cameras(rec: SampleRecord) -> None:
+        got = tuple(c.channel for c in rec.cameras)
+        if got != CAMERA_CHANNELS:
+            raise UserError(f"sample {rec.token}: cameras {', '.join(got) or 'none'}; the detector needs "
+                            f"all of {', '.join(CAMERA_CHANNELS)} in that order")
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
