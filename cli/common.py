@@ -76,6 +76,20 @@ def use_command_class(app: typer.Typer) -> None:
             info.cls = Command
 
 
+def _check(rule, option: str):
+    """A typer callback that applies one of `polarbevdet.utils.checks` to an option's value at parse time."""
+    def callback(value):
+        from polarbevdet.utils import checks
+
+        return getattr(checks, rule)(option, value)
+    return callback
+
+
+def batch_size_option(default: int | None = 4, help: str = "inference batch size.") -> typer.models.OptionInfo:
+    """`--batch-size N`: a positive integer (the one rule, `utils.checks.positive_int`)."""
+    return typer.Option(default, "--batch-size", metavar="N", help=help, callback=_check("positive_int", "--batch-size"))
+
+
 def input_file(path: str | os.PathLike | None, *, option: str, what: str = "file") -> Path:
     """`path` if it is an existing, readable file; else a one-line UserError naming `option`."""
     from polarbevdet.errors import UserError

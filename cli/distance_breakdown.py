@@ -14,6 +14,8 @@ from typing import List, Optional
 
 import typer
 
+from polarbevdet_cli.common import batch_size_option
+
 DEFAULT_BINS = "0,10,20,30,40,50"
 PREDICTIONS = "predictions"  # sub-folder of --out with one results_nusc.json per checkpoint input
 
@@ -44,8 +46,7 @@ def register(app: typer.Typer) -> None:
             None, "--split-file", metavar="FILE", help='JSON {"name": \\[scene names]}: evaluate its split --split.'),
         bins: str = typer.Option(DEFAULT_BINS, "--bins", metavar="LIST",
                                  help="ego-distance edges in metres (as eval --distance-bins; 'inf' allowed last)."),
-        batch_size: int = typer.Option(4, "--batch-size", metavar="N",
-                                       help="with --checkpoint: inference batch size."),
+        batch_size: int = batch_size_option(4, "with --checkpoint: inference batch size."),
         device: Optional[str] = typer.Option(None, "--device", metavar="DEVICE",
                                              help="with --checkpoint: cpu, cuda or cuda:N."),
         out: Path = typer.Option(..., "--out", metavar="DIR", help="folder for distance_breakdown.csv and .png."),
@@ -65,8 +66,6 @@ def register(app: typer.Typer) -> None:
             raise UserError("--checkpoint needs --infos: the prepare-data folder of the split to run on")
         if infos is not None and not checkpoints:
             raise UserError("--infos needs --checkpoint")
-        if batch_size <= 0:
-            raise UserError(f"--batch-size {batch_size}: expected a positive integer")
         plan = plan_sources(results=results or (), checkpoints=checkpoints, load=False)  # names, files present
         edges = parse_bins(bins)
         root = dataroot if dataroot is not None else default_dataroot()

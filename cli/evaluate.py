@@ -9,41 +9,12 @@ detections is one of `--results` (a file), `--checkpoint` (PyTorch inference, `e
 
 from __future__ import annotations
 
-import json
-import re
 import sys
-from pathlib import Path
 from typing import Optional
 
 import typer
 
-_HEAD_BYTES = 1 << 20  # how much of a results file the default-dataroot check reads
-_TOKEN_FIELD = re.compile(rb'"sample_token"\s*:\s*"([^"\\]{1,200})"')
-_LIST_KEY = re.compile(rb'"([^"\\]{1,200})"\s*:\s*\[')
-_BOX_LIST_FIELDS = {b"translation", b"size", b"rotation", b"velocity"}
-
-
-def check_default_dataroot(results: Path, root: Path, version: str) -> None:
-    """Without --dataroot: the sample tokens at the head of `results` must be samples of the default dataroot.
-
-    Reads the first MiB only (the full validation follows); silent when no token is found there.
-    """
-    from polarbevdet.errors import UserError
-
-    with open(results, "rb") as f:
-        head = f.read(_HEAD_BYTES)
-    tokens = set(_TOKEN_FIELD.findall(head)) | {k for k in _LIST_KEY.findall(head) if k not in _BOX_LIST_FIELDS}
-    if not tokens:
-        return
-    try:
-        known = {r["token"].encode() for r in json.loads((root / version / "sample.json").read_bytes())}
-    except (OSError, ValueError, TypeError, KeyError, AttributeError):
-        return  # an unreadable table is reported, with its name, by the evaluation itself
-    if not tokens & known:
-        example = sorted(tokens)[0].decode(errors="replace")
-        raise UserError(f"--results {results}: its sample tokens (e.g. {example!r}) are not samples of the default "
-                        f"dataroot {root} ({version}); pass the dataroot the results were made on with --dataroot")
-
+from polarbevdet_cli.common import batch_size_option
 
 def register(app: typer.Typer) -> None:
     @app.command("eval")
@@ -85,9 +56,8 @@ def register(app: typer.Typer) -> None:
         infos: Optional[str] = typer.Option(
             None, "--infos", metavar="DIR", help="with --checkpoint / --onnx: prepare-data's folder "
                                                  "(infos_<split>.npz)."),
-        batch_size: Optional[int] = typer.Option(
-            None, "--batch-size", metavar="N", help="with --checkpoint: inference batch (default 4; an ONNX graph's "
-                                                    "batch is fixed at export)."),
+        batch_size: Optional[int] = batch_size_option(
+            None, "with --checkpoint: inference batch (default 4; an ONNX graph's batch is fixed at export)."),
         format_only: bool = typer.Option(
             False, "--format-only", help="with --checkpoint / --onnx: write results_nusc.json only, no metric."),
         no_ema: bool = typer.Option(False, "--no-ema", help="with --checkpoint: the raw weights instead of the EMA."),
@@ -157,14 +127,11 @@ def register(app: typer.Typer) -> None:
         folder = OutputFolder(out, command="eval", inputs=[p for p in (res, sf, cfg_file) if p is not None])
         cfg = DetectionConfig.load(cfg_file) if cfg_file is not None else DetectionConfig.default()
         bins = parse_distance_bins(distance_bins) if distance_bins is not None else None
-        if dataroot is not None and not dataroot.strip():
-            raise UserError("--dataroot: expected a folder path, got an empty string")
         root, ver = resolve_dataroot(dataroot, version)
-        if dataroot is None:
-            check_default_dataroot(res, root, ver)
+        hint = f"the default dataroot {root} ({ver})" if dataroot is None else None
         try:
             result = evaluate_results(results_path=res, dataroot=root, version=ver, split=split, split_file=sf,
-                                      cfg=cfg, distance_bins=bins)
+                                      cfg=cfg, distance_bins=bins, foreign_hint=hint)
         except ResultsValidationError as exc:
             for line in exc.lines():
                 print(f"error: {line}", file=sys.stderr)

@@ -22,25 +22,21 @@ def run_checkpoint_eval(*, checkpoint: str, infos: str | None, dataroot: str | N
     from polarbevdet.eval.distance import parse_distance_bins
     from polarbevdet.eval.report import print_report, write_report
     from polarbevdet.inference.evaluate_checkpoint import RESULTS_NAME, evaluate_checkpoint
-    from polarbevdet.inference.predict import resolve_split_infos
+    from polarbevdet.data.infofiles.locate import locate_info_file
     from polarbevdet.utils.outdir import OutputFolder
     from polarbevdet_cli.common import input_file
 
     if infos is None:
         raise UserError("--checkpoint needs --infos: the prepare-data folder of the split to run on")
-    if batch_size <= 0:
-        raise UserError(f"--batch-size {batch_size}: expected a positive integer")
     sf = input_file(split_file, option="--split-file", what="split file") if split_file is not None else None
     cfg_file = input_file(config, option="--config", what="config file") if config is not None else None
     ckpt_path = Path(checkpoint)
     folder = OutputFolder(out, command="eval", inputs=[p for p in (sf, cfg_file, ckpt_path) if p is not None])
     cfg = DetectionConfig.load(cfg_file) if cfg_file is not None else DetectionConfig.default()
     bins = parse_distance_bins(distance_bins) if distance_bins is not None else None
-    if dataroot is not None and not dataroot.strip():
-        raise UserError("--dataroot: expected a folder path, got an empty string")
     root, ver = resolve_dataroot(dataroot, version)
     resolve_device(device)
-    resolve_split_infos(infos, split, dataroot=root, version=ver, split_file=sf)  # fails before the model builds
+    locate_info_file(infos, split, dataroot=root, version=ver, split_file=sf)  # fails before the model builds
     ckpt = resolve_checkpoint(ckpt_path)  # a missing or corrupt checkpoint: one line, nothing written
     if ckpt.skipped_note():  # a torn newest checkpoint of a run directory: one clear line, then the older one
         import sys

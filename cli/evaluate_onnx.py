@@ -22,7 +22,7 @@ def run_onnx_eval(*, onnx: str, infos: str | None, dataroot: str | None, version
     from polarbevdet.eval.config import DetectionConfig
     from polarbevdet.eval.distance import parse_distance_bins
     from polarbevdet.eval.report import print_report, write_report
-    from polarbevdet.inference.predict import resolve_split_infos
+    from polarbevdet.data.infofiles.locate import locate_info_file
     from polarbevdet.utils.outdir import OutputFolder
     from polarbevdet_cli.common import input_file
 
@@ -41,10 +41,8 @@ def run_onnx_eval(*, onnx: str, infos: str | None, dataroot: str | None, version
                                                        if p is not None])
     cfg = DetectionConfig.load(cfg_file) if cfg_file is not None else DetectionConfig.default()
     bins = parse_distance_bins(distance_bins) if distance_bins is not None else None
-    if dataroot is not None and not dataroot.strip():
-        raise UserError("--dataroot: expected a folder path, got an empty string")
     root, ver = resolve_dataroot(dataroot, version)
-    resolve_split_infos(infos, split, dataroot=root, version=ver, split_file=sf)
+    locate_info_file(infos, split, dataroot=root, version=ver, split_file=sf)
     with folder as tmp:
         ev = evaluate_onnx(onnx=spec.model_path, infos=infos, dataroot=root, version=ver, split=split, split_file=sf,
                            out_dir=tmp, format_only=format_only, distance_bins=bins, detection_cfg=cfg)

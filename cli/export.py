@@ -63,12 +63,9 @@ def register(app: typer.Typer) -> None:
         records = root = info_file = None
         if infos is not None:
             from polarbevdet.data.infofiles.infos import load_infos
-            from polarbevdet.inference.predict import resolve_split_infos
-
-            if dataroot is not None and not dataroot.strip():
-                raise UserError("--dataroot: expected a folder path, got an empty string")
+            from polarbevdet.data.infofiles.locate import locate_info_file
             root, ver = resolve_dataroot(dataroot, version)
-            info_file = resolve_split_infos(infos, split, dataroot=root, version=ver)
+            info_file = locate_info_file(infos, split, dataroot=root, version=ver)
             records = load_infos(info_file)
         ckpt = resolve_checkpoint(ckpt_path)
         with folder as tmp:

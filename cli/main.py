@@ -26,11 +26,11 @@ app = typer.Typer(
 
 
 def _register_commands() -> None:
-    from polarbevdet_cli import (demo, distance_breakdown, evaluate, export, grid_density, make_synthetic,
-                                 prepare_data, revolve_test, train, visualize)
+    from polarbevdet_cli import (convert_official, demo, distance_breakdown, evaluate, export, grid_density,
+                                 make_synthetic, prepare_data, revolve_test, train, visualize)
 
     for module in (prepare_data, evaluate, make_synthetic, grid_density, distance_breakdown, train, visualize,
-                   demo, revolve_test, export):
+                   demo, revolve_test, export, convert_official):
         module.register(app)
 
 

@@ -44,8 +44,6 @@ def register(app: typer.Typer) -> None:
             raise UserError("give either --splits or --split-file, not both")
         check_out_dir(out)  # before anything is read (prepare_data checks again, with its inputs)
         sf = input_file(split_file, option="--split-file", what="split file") if split_file is not None else None
-        if dataroot is not None and not dataroot.strip():
-            raise UserError("--dataroot: expected a folder path, got an empty string")
         root, ver = resolve_dataroot(dataroot, version)
         summary = run(root, ver, out, splits=splits, split_file=sf, tables_only=tables_only, reference=reference)
         for name, s in summary["splits"].items():

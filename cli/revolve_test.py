@@ -13,6 +13,8 @@ from typing import List, Optional
 
 import typer
 
+from polarbevdet_cli.common import batch_size_option
+
 
 def register(app: typer.Typer) -> None:
     @app.command("revolve-test")
@@ -37,7 +39,7 @@ def register(app: typer.Typer) -> None:
             "rig", "--revolve-mode", metavar="NAME",
             help="rig: each camera keeps its lens, its pose turned by K x 60 degrees (default); slots: each image "
                  "gets the calibration of the slot it is fed at (docs/analysis.md)."),
-        batch_size: int = typer.Option(4, "--batch-size", metavar="N", help="inference batch size."),
+        batch_size: int = batch_size_option(4),
         device: Optional[str] = typer.Option(None, "--device", metavar="DEVICE", help="cpu, cuda or cuda:N."),
         out: str = typer.Option(..., "--out", metavar="DIR",
                                 help="folder for revolve_test.csv and one sub-folder per checkpoint and view."),
@@ -56,11 +58,7 @@ def register(app: typer.Typer) -> None:
         if not checkpoint:
             raise UserError("--checkpoint: give at least one checkpoint as NAME=C (e.g. --checkpoint polar=runs/p)")
         check_revolve_options(revolve=True, step=revolve_step, mode=revolve_mode)  # the rule eval --revolve uses
-        if batch_size <= 0:
-            raise UserError(f"--batch-size {batch_size}: expected a positive integer")
         sf = input_file(split_file, option="--split-file", what="split file") if split_file is not None else None
-        if dataroot is not None and not dataroot.strip():
-            raise UserError("--dataroot: expected a folder path, got an empty string")
         root, ver = resolve_dataroot(dataroot, version)
         run = SplitRun(infos=Path(infos), dataroot=root, version=ver, split=split, split_file=sf, batch_size=batch_size,
                        device=device)

@@ -14,6 +14,8 @@ from typing import Optional
 
 import typer
 
+from polarbevdet_cli.common import batch_size_option
+
 
 def register(app: typer.Typer) -> None:
     @app.command("visualize")
@@ -36,8 +38,7 @@ def register(app: typer.Typer) -> None:
             None, "--checkpoint", metavar="FILE",
             help="instead of --results: a polarbev train checkpoint (file or run directory); inference of the "
                  "drawn key frames only, written to results_nusc.json in the output folder."),
-        batch_size: int = typer.Option(4, "--batch-size", metavar="N",
-                                       help="with --checkpoint: inference batch size."),
+        batch_size: int = batch_size_option(4, "with --checkpoint: inference batch size."),
         device: Optional[str] = typer.Option(None, "--device", metavar="DEVICE",
                                              help="with --checkpoint: cpu, cuda or cuda:N."),
         score_thr: float = typer.Option(0.3, "--score-thr", metavar="X",
@@ -69,8 +70,6 @@ def register(app: typer.Typer) -> None:
 
         if results is not None and checkpoint is not None:
             raise UserError("--results and --checkpoint: give one source of predictions, not both")
-        if batch_size <= 0:
-            raise UserError(f"--batch-size {batch_size}: expected a positive integer")
         if results is not None:
             results = input_file(results, option="--results", what="results file")
         if checkpoint is not None and not checkpoint.exists():

@@ -10,7 +10,6 @@ import pytest
 from conftest import DATA_SAMPLES
 from metric_tables import Ann, Frame, Scene, write_dataroot
 from polarbevdet.errors import UserError
-from polarbevdet_cli.evaluate import check_default_dataroot
 from polarbevdet_cli.main import main
 
 
@@ -83,34 +82,25 @@ def test_prepare_split_file_that_is_a_folder(tmp_path, capsys):
              "is a folder, expected a split file")
 
 
-def test_eval_without_dataroot_on_foreign_results(tmp_path, monkeypatch, capsys):
-    import polarbevdet.eval.evaluate as ev
-
+def test_eval_without_dataroot_on_foreign_results(tmp_path, capsys):
     r = tmp_path / "other"
     info = write_dataroot(r, "v1.0-other", [Scene("scene-x", [Frame(boxes=[Ann("vehicle.car", (5.0, 0.0, 1.0))])])])
     res = results_for(info["samples"], tmp_path / "results.json")
-
-    def boom(*a, **k):
-        raise AssertionError("scored before the default-dataroot check")
-
-    monkeypatch.setattr(ev, "evaluate_results", boom)
     err = one_line(*run(capsys, ["eval", "--results", res, "--split", "synth_val", "--out", tmp_path / "o"]),
                    "not samples of the default dataroot", str(DATA_SAMPLES), "--dataroot")
     assert info["samples"][0] in err and not (tmp_path / "o").exists()
+    # with --dataroot given, foreign tokens are violations of that dataroot, one line each (no hint)
+    rc, out = run(capsys, ["eval", "--results", res, "--dataroot", DATA_SAMPLES, "--split", "synth_val", "--out",
+                           tmp_path / "o"])
+    assert rc == 2 and "is not in the sample table of the dataset" in out and "default dataroot" not in out
 
 
-def test_default_dataroot_check_accepts_its_own_results(tmp_path):
+def test_default_dataroot_accepts_its_own_results(tmp_path, capsys):
     tokens = [s["token"] for s in json.loads((DATA_SAMPLES / "v1.0-synth" / "sample.json").read_text())]
-    check_default_dataroot(results_for(tokens, tmp_path / "a.json"), DATA_SAMPLES, "v1.0-synth")
     empty = tmp_path / "b.json"  # empty box lists: the keys are the tokens
-    empty.write_text(json.dumps({"meta": {}, "results": {t: [] for t in tokens}}))
-    check_default_dataroot(empty, DATA_SAMPLES, "v1.0-synth")
-    empty.write_text(json.dumps({"meta": {}, "results": {"f" * 32: []}}))
-    with pytest.raises(UserError, match="not samples of the default dataroot"):
-        check_default_dataroot(empty, DATA_SAMPLES, "v1.0-synth")
-    nothing = tmp_path / "c.json"
-    nothing.write_text(json.dumps({"meta": {}, "results": {}}))
-    check_default_dataroot(nothing, DATA_SAMPLES, "v1.0-synth")  # no token: the validation decides
+    empty.write_text(json.dumps({"meta": {"use_camera": True}, "results": {t: [] for t in tokens}}))
+    rc, err = run(capsys, ["eval", "--results", empty, "--split", "synth_val", "--out", tmp_path / "o"])
+    assert rc == 0 and "default dataroot" not in err, err
 
 
 def test_prepare_warns_about_each_empty_split(real_a, tmp_path, capsys):

@@ -18,7 +18,7 @@ import torch
 
 from conftest import DATA_SAMPLES, FAST_TRAIN_SET, REPO
 
-STEPS = 10
+STEPS = 30  # long enough that a signal after the third logged step always lands before the end
 
 
 def _sets(*extra):

@@ -40,7 +40,7 @@ def _base(infos, run_dir, *extra):
     (["--set", "train.optim.nope=1"], "unknown key 'nope'"),
     (["--set", "train.epochs=0"], "train.epochs=0"),
     (["--max-steps", "0"], "--max-steps 0"),
-    (["--split", "mini_val"], "no infos_mini_val.npz"),
+    (["--split", "mini_val"], "no info file for split 'mini_val'"),
     (["--device", "tpu"], "--device"),
 ])
 def test_bad_options_are_one_line_errors_before_anything_is_written(run, data_samples_infos, tmp_path, case, expect):

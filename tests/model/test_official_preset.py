@@ -48,6 +48,13 @@ OFFICIAL_VALUES = {
     "data.nan_velocity": ("zero", "ignore"),
     "temporal.align_mode": ("recursive", "direct"),
     "stereo.start_mode": ("self", "skip"),
+    "stereo.pixel_grid": ("official", "centre"),
+    "temporal.sample_positions": ("edge", "centre"),
+    "temporal.outer_padding": ("zeros", "inside"),
+    "temporal.time_channel": ("frames", "timestamps"),
+    "view_transformer.binning": ("truncate", "floor"),
+    "image_encoder.channel_order": ("bgr", "rgb"),
+    "data.image_aug_matrix": ("official", "exact"),
 }
 
 

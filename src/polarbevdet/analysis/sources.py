@@ -63,13 +63,13 @@ class SplitRun:
 
     def check(self) -> Path:
         """Validate before any slow work; returns the info file of the split."""
+        from polarbevdet.data.infofiles.locate import locate_info_file
+        from polarbevdet.utils.checks import positive_int
         from polarbevdet.utils.device import resolve_device
-        from polarbevdet.inference.predict import resolve_split_infos
 
-        if self.batch_size <= 0:
-            raise UserError(f"--batch-size {self.batch_size}: expected a positive integer")
+        positive_int("--batch-size", self.batch_size)
         resolve_device(self.device)
-        return resolve_split_infos(self.infos, self.split, dataroot=self.dataroot, version=self.version,
+        return locate_info_file(self.infos, self.split, dataroot=self.dataroot, version=self.version,
                                    split_file=self.split_file)
 
 

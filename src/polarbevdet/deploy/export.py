@@ -55,8 +55,9 @@ def check_export_options(*, opset: int, batch: int, fixed_geometry: bool, infos:
         raise UserError(f"--opset {opset}: expected {MIN_OPSET}..{max_opset()} (GridSample and ScatterND with "
                         f"reduction 'add' need opset {MIN_OPSET}; torch {torch.__version__} writes at most "
                         f"{max_opset()})")
-    if batch < 1:
-        raise UserError(f"--batch {batch}: expected a positive integer")
+    from polarbevdet.utils.checks import positive_int
+
+    positive_int("--batch", batch)
     if fixed_geometry and infos is None:
         raise UserError("--fixed-geometry needs --infos and --split: the calibration to bake is that of a sample")
 
@@ -248,7 +249,7 @@ def export_model(model, cfg, *, frames: list, out_dir: str | os.PathLike, opset:
     model = model.eval()
     temporal = model.is_temporal
     batch, cameras = frames[0].geometry.batch_size, frames[0].geometry.num_cameras
-    fixed_cells = model.view_transformer.cells(frames[0].geometry) if fixed_geometry else None
+    fixed_cells = model.view_transformer.cells(model.inputs.geometry(frames[0].geometry)) if fixed_geometry else None
     graph = ExportGraph(model, with_depth=with_depth, fixed_cells=fixed_cells)
     inputs = graph_inputs(model, cfg, batch, cameras)
     outputs = graph_outputs(model, cfg, batch, cameras, with_depth=with_depth)

@@ -138,8 +138,9 @@ class ExportGraph(nn.Module):
     def forward(self, images: torch.Tensor, pix_T_cam: torch.Tensor, post_T_img: torch.Tensor,
                 bev_T_cam: torch.Tensor, *temporal_inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         m = self.model
-        geometry = CameraGeometry(pix_T_cam=pix_T_cam, post_T_img=post_T_img, bev_T_cam=bev_T_cam)
-        levels, image_features = m.encode_images(images)  # 4 x (B·N, ...), B, N, C_img, Hf, Wf
+        geometry = m.inputs.geometry(CameraGeometry(pix_T_cam=pix_T_cam, post_T_img=post_T_img, bev_T_cam=bev_T_cam))
+        pix_T_cam, post_T_img, bev_T_cam = geometry.pix_T_cam, geometry.post_T_img, geometry.bev_T_cam
+        levels, image_features = m.encode_images(images)  # 4 x (B·N, ...), B, N, C_img, Hf, Wf (channel order in)
         depth_logits, context = m.depth_net(image_features, geometry)  # B, N, D, Hf, Wf / B, N, C, Hf, Wf
         next_memory: tuple[torch.Tensor, ...] = ()
         if m.is_temporal:
@@ -167,7 +168,8 @@ class ExportGraph(nn.Module):
         index = self.fixed_index
         if index is None:
             points = graph_ops.frustum_points(self.frustum, pix_T_cam, post_T_img, bev_T_cam)  # B, N, D, Hf, Wf, 3
-            index = scatter_index(graph_ops.flat_cell_index(self.grid, points), self.grid.shape)
+            cells = graph_ops.flat_cell_index(self.grid, points, self.model.view_transformer.binning)
+            index = scatter_index(cells, self.grid.shape)
         return depth_probs, splat(depth_probs, context.float(), index, self.grid.shape)  # ..., B, C, rows, cols
 
     def _stereo_term(self, levels, depth_logits, geometry, global_T_bev, start, previous):

@@ -10,7 +10,8 @@ from Mul / Add / Div / Sin / Cos / Floor / Where only, all in float64:
 - `atan2`: a float32 atan2 (one ulp ≈ 1e-7 rad) refined by one Newton step on f(θ) = x·sin θ − y·cos θ in float64:
   the error e becomes e − tan e ≈ −e³/3 (< 1e-20), so the result is float64-accurate (a few ulp of atan2);
 - `flat_cell_index`: the binning rule of `grids_torch.cell_index` (floor, θ = π wraps to column 0, θ just
-  below π clamped, valid rows / columns / heights) without its numpy re-binning of points within 1e-9 of a cell
+  below π clamped, valid rows / columns / heights; or the authors' truncation, `binning="truncate"`, written as
+  Where(x ≥ 0, Floor, Ceil) since ONNX has no Trunc) without its numpy re-binning of points within 1e-9 of a cell
   edge: the two agree except for points within a few ulp of an edge (tests/deploy/test_graph_ops.py).
 
 All functions run in eager PyTorch too (the tests compare them with the model's functions there).
@@ -78,9 +79,36 @@ def to_polar(xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return theta, torch.sqrt(x * x + y * y)
 
 
-def flat_cell_index(grid: BEVGrid, points: torch.Tensor) -> torch.Tensor:
+def truncate(x: torch.Tensor) -> torch.Tensor:
+    """Rounding toward zero (`.long()` of a float) from Floor / Ceil / Where (ONNX has no Trunc operator)."""
+    return torch.where(x >= 0, torch.floor(x), torch.ceil(x))
+
+
+def _flat_cell_index_truncated(grid: BEVGrid, p: torch.Tensor) -> torch.Tensor:
+    """The authors' `.long()` binning (`grids_torch.cell_index(binning="truncate")`): (...) int64, -1 outside."""
+    if isinstance(grid, PolarGrid):
+        x, y = p[..., 0], p[..., 1]
+        col = truncate((atan2(y, x) + math.pi) / grid.azimuth_step)  # atan2 ∈ [-π, π], not wrapped
+        row = truncate((torch.sqrt(x * x + y * y) - grid.r_min) / grid.radius_step)
+    elif isinstance(grid, CartesianGrid):
+        col = truncate((p[..., 0] - grid.x_min) / grid.x_step)
+        row = truncate((p[..., 1] - grid.y_min) / grid.y_step)
+    else:
+        raise TypeError(f"grid must be a PolarGrid or CartesianGrid, got {type(grid).__name__}")
+    rows, cols = grid.shape
+    zi = truncate((p[..., 2] - grid.z_min) / (grid.z_max - grid.z_min))
+    valid = (col >= 0) & (col < cols) & (row >= 0) & (row < rows) & (zi == 0)
+    flat = row * cols + col
+    return torch.where(valid, flat, torch.full_like(flat, -1.0)).to(torch.int64)
+
+
+def flat_cell_index(grid: BEVGrid, points: torch.Tensor, binning: str = "floor") -> torch.Tensor:
     """points (..., 3) in the BEV frame -> (...) int64 row·cols + col, -1 outside the grid (or non-finite)."""
     p = points.to(torch.float64)
+    if binning == "truncate":
+        return _flat_cell_index_truncated(grid, p)
+    if binning != "floor":
+        raise ValueError(f"binning '{binning}': expected 'floor' or 'truncate'")
     z = p[..., 2]
     if isinstance(grid, PolarGrid):
         theta, r = to_polar(p[..., :2])

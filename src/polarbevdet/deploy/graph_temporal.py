@@ -2,8 +2,8 @@
 
 The model keeps its memory in `TemporalMemory` / `StereoMemory` objects and decides per batch which slots restart
 (`bool(where.any())`, `nonzero`); a traced graph must compute every slot and choose with `Where`. The functions
-here run the model's own modules and pure functions (`TemporalFusion.fuse_frames`, `align.sample_coords` +
-`bilinear_sample`, the stereo neck, `select_hypotheses`, `cost_volume_reference`, the similarity net,
+here run the model's own modules and pure functions (`TemporalFusion.fuse_frames`, `align.align_bev` with the
+fusion's sample positions, padding and time channel, the stereo neck, `select_hypotheses`, `cost_volume_reference`, the similarity net,
 `interpolate_hypotheses`) on that formulation:
 
 - a slot whose `sequence_start` is true fuses T copies of its current frame (identity motion, Δt = 0) and matches
@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from polarbevdet.deploy import graph_ops
 from polarbevdet.model.stereo import interpolate_hypotheses, select_hypotheses
 from polarbevdet.model.stereo_cost import augmented_intrinsics, cost_volume_reference
-from polarbevdet.model.temporal.align import bilinear_sample, column_mode, sample_coords
+from polarbevdet.model.temporal.align import align_bev
 from polarbevdet.data.loading.batch import CameraGeometry
 
 MEMORY_KEYS = ("maps", "global_T_bev", "timestamps", "valid")  # TemporalMemory's tensors, in this order
@@ -55,11 +55,11 @@ def temporal_fuse(temporal, bev: torch.Tensor, global_T_bev: torch.Tensor, times
     stamps = _pick(sequence_start, timestamps.view(b, 1).expand(b, t), stamps)  # B, T
     valid = valid & ~sequence_start.view(b, 1)  # B, T  warm-up copies are not genuine past frames
     prev_T_cur = graph_ops.inverse_affine(poses) @ cur.unsqueeze(1)  # B, T, 4, 4
-    u, v, inside = sample_coords(temporal.grid, prev_T_cur.reshape(b * t, 4, 4), to_polar=graph_ops.to_polar)
-    aligned = bilinear_sample(maps.reshape(b * t, c, rows, cols), u, v, inside,
-                              columns=column_mode(temporal.grid, temporal.circular_azimuth))  # B·T, C, rows, cols
+    aligned = align_bev(maps.reshape(b * t, c, rows, cols), prev_T_cur.reshape(b * t, 4, 4), temporal.grid,
+                        circular_azimuth=temporal.circular_azimuth, positions=temporal.sample_positions,
+                        padding=temporal.outer_padding, to_polar=graph_ops.to_polar)  # B·T, C, rows, cols
     aligned = aligned.reshape(b, t, c, rows, cols)
-    fused = temporal.fuse_frames(bev, aligned, timestamps, stamps)  # B, C', rows, cols
+    fused = temporal.fuse_frames(bev, aligned, timestamps, stamps, valid)  # B, C', rows, cols
     if temporal.align_mode == "recursive":  # the authors': keep the history already aligned, at the current pose
         maps, poses = aligned, cur.unsqueeze(1).expand(b, t, 4, 4)
     next_maps = torch.cat([bev.unsqueeze(1), maps[:, :t - 1]], dim=1)  # B, T, C, rows, cols
@@ -105,7 +105,7 @@ def stereo_term(stereo, table: torch.Tensor, mono_logits: torch.Tensor, features
     depth = depth.reshape(b, n, k, hf * p, wf * p)  # B, N, K, Hs, Ws  (each cell's hypothesis on its p x p pixels)
     lin, tau = stereo_projection(CameraGeometry(*current[1:4]), current[4], CameraGeometry(*prev[1:4]), prev[4])
     volume = cost_volume_reference(features, prev[0], lin, tau, depth, groups=stereo.groups,
-                                   image_size=stereo.image_size)  # B, N, G, K, Hs, Ws
+                                   image_size=stereo.image_size, pixel_offset=stereo.pixel_offset)  # B, N, G, K, Hs, Ws
     g, hs, ws = volume.shape[2], volume.shape[4], volume.shape[5]
     score = stereo.similarity_net(volume.reshape(b * n, g, k, hs, ws)).reshape(b * n, k, hs, ws)  # B·N, K, Hs, Ws
     score = F.avg_pool2d(score, p).reshape(b, n, k, hf, wf)  # B, N, K, Hf, Wf

@@ -109,9 +109,9 @@ def evaluate_onnx(*, onnx: str | os.PathLike, infos: str | os.PathLike, dataroot
     `eval --checkpoint`; metrics_summary.json's meta names the graph)."""
     from polarbevdet.data.infofiles.infos import load_infos
     from polarbevdet.eval.evaluate import evaluate_results
-    from polarbevdet.inference.predict import resolve_split_infos
+    from polarbevdet.data.infofiles.locate import locate_info_file
 
-    info_file = resolve_split_infos(infos, split, dataroot=dataroot, version=version, split_file=split_file)
+    info_file = locate_info_file(infos, split, dataroot=dataroot, version=version, split_file=split_file)
     detector = OnnxDetector(onnx, threads=threads)
     out_path = Path(out_dir) / results_name
     pred = predict_onnx_to_results(detector=detector, records=load_infos(info_file), dataroot=dataroot,

@@ -5,45 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
+from polarbevdet.data.infofiles.locate import locate_info_file
 from polarbevdet.engine.config import apply_train_overrides, default_recipe, get_recipe, split_overrides
 from polarbevdet.engine.loop import TrainRequest
 from polarbevdet.engine.rundir import RunDir
 from polarbevdet.engine.setup import check_pretrained
 from polarbevdet.errors import UserError
-
-
-def info_file_split(path: Path) -> str | None:
-    """The split an info file holds: prepare-data's meta, else its name (infos_<split>.npz)."""
-    from polarbevdet.data.infofiles.infos import load_infos
-
-    split = load_infos(path).meta.get("split")
-    if split:
-        return str(split)
-    name = Path(path).name
-    return name[len("infos_"):-len(".npz")] if name.startswith("infos_") and name.endswith(".npz") else None
-
-
-def resolve_infos(infos: Path, split: str | None) -> Path:
-    """`--infos DIR [--split S]` -> DIR/infos_S.npz (S defaults to train), or `--infos FILE`, whose split must be
-    `--split` when that is given (never ignored)."""
-    from polarbevdet.data.infofiles.infos import info_path
-
-    infos = Path(infos)
-    if infos.is_file():
-        held = info_file_split(infos) if split is not None else None
-        if held is not None and held != split:
-            raise UserError(f"--infos {infos}: holds split '{held}', not --split {split}; pass the folder with "
-                            f"--split {split}, or drop --split")
-        return infos
-    split = split or "train"
-    if not infos.exists():
-        raise UserError(f"--infos {infos}: not found (run `polarbev prepare-data --out {infos}` first)")
-    path = info_path(infos, split)
-    if not path.is_file():
-        have = sorted(p.name for p in infos.glob("infos_*.npz"))
-        raise UserError(f"--infos {infos}: no {path.name} for --split {split}"
-                        + (f" (there: {', '.join(have)})" if have else " (no info files there)"))
-    return path
 
 
 def _explicit_none(overrides: Sequence[str]) -> bool:
@@ -68,9 +35,10 @@ def build_train_request(*, preset: str | None, overrides: Sequence[str], recipe:
         run.check_new()
     else:
         run.check_resumable()
+    from polarbevdet.utils.checks import positive_int
+
     for name, value in (("--epochs", epochs), ("--max-steps", max_steps), ("--batch-size", batch_size)):
-        if value is not None and value <= 0:
-            raise UserError(f"{name} {value}: expected a positive integer")
+        positive_int(name, value)
     if workers is not None and workers < 0:
         raise UserError(f"--workers {workers}: expected 0 or more")
     if max_minutes is not None and not max_minutes > 0:
@@ -126,7 +94,7 @@ def build_train_request(*, preset: str | None, overrides: Sequence[str], recipe:
 
     eval_spec = build_eval_spec(**(eval_options or {}), checkpoint_every=train_cfg.checkpoint_every,
                                 train_dataroot=root) if eval_options else None
-    return TrainRequest(preset=preset, model_cfg=model_cfg, train_cfg=train_cfg, infos=resolve_infos(infos, split),
+    return TrainRequest(preset=preset, model_cfg=model_cfg, train_cfg=train_cfg, infos=locate_info_file(infos, split, dataroot=root, default_split="train"),
                         dataroot=root, run_dir=run.path, max_minutes=max_minutes, device=device, resume=resume,
                         command=command, init_from=Path(init_from) if init_from is not None else None,
                         eval_spec=eval_spec)

@@ -71,12 +71,12 @@ def build_eval_spec(*, infos: Path | None, split: str | None, dataroot: Path | N
         raise UserError(f"--eval-every {step}: evaluations score checkpoints, so it must be a multiple of "
                         f"train.checkpoint_every={checkpoint_every}")
     from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
-    from polarbevdet.inference.predict import resolve_split_infos
+    from polarbevdet.data.infofiles.locate import locate_info_file
 
     root, version = resolve_dataroot(str(dataroot if dataroot is not None else train_dataroot), None)
     if split_file is not None and not Path(split_file).is_file():
         raise UserError(f"--eval-split-file {split_file}: file not found")
-    resolve_split_infos(infos, split, dataroot=root, version=version, split_file=split_file)
+    locate_info_file(infos, split, dataroot=root, version=version, split_file=split_file)
     return EvalSpec(infos=str(Path(infos).resolve()), split=split, dataroot=str(Path(root).resolve()), version=version,
                     every=step, split_file=None if split_file is None else str(Path(split_file).resolve()))
 

@@ -61,7 +61,7 @@ class StepOptions:
     amp_dtype: torch.dtype | None = None  # autocast dtype, None = full precision
     grad_clip: float = 0.0
     use_history: bool = True
-    velocity_weight: float = 1.0  # set on the head for this step (the authors' single-frame phase: 0.2)
+    velocity_weight: float | None = None  # this step's velocity-loss weight (the phase's; None: the head's own)
     # a static fp16 loss scale: the scale of the next step (engine.schedule.Fp16ScaleSchedule); None = the
     # scaler's own dynamic update
     next_loss_scale: float | None = None
@@ -78,19 +78,13 @@ def _autocast(device: torch.device, dtype: torch.dtype | None):
     return torch.autocast(device_type=device.type, dtype=dtype)
 
 
-def _forward(model: nn.Module, batch: Batch, memory: Any, use_history: bool):
-    core = unwrap(model)
-    if getattr(core, "is_temporal", False):
-        return model(batch, memory=memory, use_history=use_history)
-    return model(batch)
-
-
-def heatmap_normalizer(core: nn.Module, micro: Sequence[Batch], ctx: DistContext) -> torch.Tensor | None:
-    """Mean number of heatmap peaks per micro-batch over the step's micro-batches on all ranks."""
-    head = getattr(core, "head", None)
-    if head is None or not hasattr(head, "count_peaks"):
+def heatmap_normalizer(core, micro: Sequence[Batch], ctx: DistContext) -> torch.Tensor | None:
+    """Mean number of heatmap peaks per micro-batch over the step's micro-batches on all ranks (`core`: a
+    `model.detector.BEVDetector`; None without a head)."""
+    peaks = [core.heatmap_peaks(b) for b in micro]
+    if any(p is None for p in peaks):
         return None
-    counts = torch.stack([head.count_peaks(b.gt_boxes, b.gt_labels) for b in micro]).sum()
+    counts = torch.stack(peaks).sum()
     reduce_device = ctx.device if ctx.device.type == "cuda" else torch.device("cpu")
     total = ctx.all_reduce_sum(counts.to(reduce_device).reshape(1))
     return (total / (len(micro) * ctx.world_size)).reshape(())
@@ -108,9 +102,7 @@ def optimizer_step(
     options: StepOptions,
     memory: Any = None,
 ) -> StepResult:
-    core = unwrap(model)
-    if getattr(core, "head", None) is not None and hasattr(core.head, "velocity_weight"):
-        core.head.velocity_weight = options.velocity_weight
+    core = unwrap(model)  # a model.detector.BEVDetector (its memory is None for single-frame models)
     norm = heatmap_normalizer(core, micro_batches, ctx)
     optimizer.zero_grad(set_to_none=True)
     sums: dict[str, float] = {}
@@ -122,8 +114,8 @@ def optimizer_step(
             else contextlib.nullcontext()
         with sync:
             with _autocast(ctx.device, options.amp_dtype):
-                out = _forward(model, batch, memory, options.use_history)
-                losses = core.loss(batch, out, heatmap_normalizer=norm)
+                out = model(batch, memory=memory, use_history=options.use_history)
+                losses = core.loss(batch, out, heatmap_normalizer=norm, velocity_weight=options.velocity_weight)
             memory = getattr(out, "memory", None)
             values = torch.stack([v.detach().float() for v in losses.values()])  # terms
             bad = not bool(torch.isfinite(values).all())

@@ -1,6 +1,6 @@
 """A training run's state in a checkpoint: what `write_checkpoint` stores and `restore_checkpoint` puts back.
 
-The payload (engine.checkpoint's file format, loadable with `torch.load(weights_only=True)`):
+The payload (`TrainState`, in the file format of `polarbevdet.checkpoint`, loadable with `torch.load(weights_only=True)`):
     preset, model_config (JSON text), train_config (JSON text), step (optimiser steps done), epoch,
     micro_batches (the data position), elapsed_s (training time of every session), world_size,
     model (state dict), ema (state dict or None), optimizer, scaler (or None), memory (temporal models: every
@@ -12,7 +12,9 @@ bitwise exact (engine.loop).
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, ClassVar
 
 from polarbevdet.checkpoint import (Checkpoint, capture_rng, checkpoint_name, prune_checkpoints, restore_rng,
                                            save_checkpoint)
@@ -24,6 +26,49 @@ from polarbevdet.engine.step import unwrap
 from polarbevdet.errors import UserError
 
 
+@dataclass
+class TrainState:
+    """Everything of a training run a checkpoint holds, and the one definition of its payload's keys.
+
+    `to_payload()` is what `checkpoint.save_checkpoint` writes (plain containers and tensors, loadable with
+    `torch.load(weights_only=True)`); `from_payload` reads it back with one-line errors for what is missing."""
+
+    preset: str
+    model_config: str  # JSON text (model.config.config_to_json)
+    train_config: str  # JSON text (engine.config.train_config_to_dict)
+    step: int  # optimiser steps done
+    epoch: int
+    micro_batches: int  # the data position: micro-batches consumed
+    elapsed_s: float  # training time of every session so far
+    world_size: int
+    model: dict[str, Any]  # state dict
+    optimizer: dict[str, Any]
+    rng: dict[str, Any]  # engine's checkpoint.capture_rng
+    ema: dict[str, Any] | None = None
+    scaler: dict[str, Any] | None = None
+    memory: list | None = None  # temporal models: per rank, one state dict per stream group (gather_memories)
+
+    KEYS: ClassVar[tuple[str, ...]] = ("preset", "model_config", "train_config", "step", "epoch", "micro_batches", "elapsed_s", "world_size",
+                                        "model", "optimizer", "rng", "ema", "scaler", "memory")
+    REQUIRED: ClassVar[tuple[str, ...]] = ("preset", "model_config", "step", "model", "optimizer", "rng")
+
+    def to_payload(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.KEYS}
+
+    @classmethod
+    def from_payload(cls, payload: dict[str, Any], *, source: str) -> "TrainState":
+        missing = [k for k in cls.REQUIRED if payload.get(k) is None]
+        if missing:
+            raise UserError(f"{source}: not a training checkpoint that --resume can continue (no "
+                            f"{', '.join(missing)}; a converted or exported file starts a run with --init-from)")
+        return cls(preset=str(payload["preset"]), model_config=payload["model_config"],
+                   train_config=payload.get("train_config") or "{}", step=int(payload["step"]),
+                   epoch=int(payload.get("epoch", 0)), micro_batches=int(payload.get("micro_batches", 0)),
+                   elapsed_s=float(payload.get("elapsed_s", 0.0)), world_size=int(payload.get("world_size", 1)),
+                   model=payload["model"], optimizer=payload["optimizer"], rng=payload["rng"],
+                   ema=payload.get("ema"), scaler=payload.get("scaler"), memory=payload.get("memory"))
+
+
 def write_checkpoint(run: RunDir, ctx: DistContext, *, step: int, epoch: int, accumulate: int, model, optimizer,
                      ema, scaler, memories: list, preset: str, model_cfg, train_cfg: TrainConfig, elapsed: float,
                      keep: int) -> Path:
@@ -33,15 +78,13 @@ def write_checkpoint(run: RunDir, ctx: DistContext, *, step: int, epoch: int, ac
     path = run.checkpoints / checkpoint_name(step)
     gathered = gather_memories(memories, ctx)  # every rank's temporal memories (None for single-frame models)
     if ctx.is_main:
-        save_checkpoint(path, {
-            "preset": preset, "model_config": config_to_json(model_cfg),
-            "train_config": json.dumps(train_config_to_dict(train_cfg)), "step": step, "epoch": epoch,
-            "micro_batches": step * accumulate, "elapsed_s": elapsed, "world_size": ctx.world_size,
-            "model": unwrap(model).state_dict(), "ema": ema.state_dict() if ema is not None else None,
-            "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict() if scaler is not None else None,
-            "memory": gathered,
-            "rng": capture_rng(),
-        })
+        state = TrainState(preset=preset, model_config=config_to_json(model_cfg),
+                           train_config=json.dumps(train_config_to_dict(train_cfg)), step=step, epoch=epoch,
+                           micro_batches=step * accumulate, elapsed_s=elapsed, world_size=ctx.world_size,
+                           model=unwrap(model).state_dict(), optimizer=optimizer.state_dict(), rng=capture_rng(),
+                           ema=ema.state_dict() if ema is not None else None,
+                           scaler=scaler.state_dict() if scaler is not None else None, memory=gathered)
+        save_checkpoint(path, state.to_payload())
         prune_checkpoints(run.checkpoints, keep=keep)
         run.write_curves()
     ctx.barrier()
@@ -51,39 +94,39 @@ def write_checkpoint(run: RunDir, ctx: DistContext, *, step: int, epoch: int, ac
 def restore_checkpoint(ckpt: Checkpoint, *, model, optimizer, ema, scaler, preset: str, model_cfg,
                        ctx: DistContext, groups: int) -> tuple[int, float, list]:
     """Put a checkpoint's state back; (step, training seconds so far, the stream groups' memories)."""
-    p = ckpt.payload
-    if p["preset"] != preset:
-        raise UserError(f"{ckpt.path}: a checkpoint of preset '{p['preset']}', this run is '{preset}'")
+    p = TrainState.from_payload(ckpt.payload, source=str(ckpt.path))
+    if p.preset != preset:
+        raise UserError(f"{ckpt.path}: a checkpoint of preset '{p.preset}', this run is '{preset}'")
     diff = config_difference(ckpt.model_config(), model_cfg)
     if diff:
         raise UserError(f"{ckpt.path}: its model config differs from the run's at {diff}")
-    if int(p.get("world_size", 1)) != ctx.world_size:
-        raise UserError(f"{ckpt.path}: written by {p.get('world_size')} process(es); resume with the same number "
+    if p.world_size != ctx.world_size:
+        raise UserError(f"{ckpt.path}: written by {p.world_size} process(es); resume with the same number "
                         f"(got {ctx.world_size}) so that the data order continues exactly")
     from polarbevdet.model.weights import load_weights
 
-    load_weights(model, p.get("model"), source=str(ckpt.path))
+    load_weights(model, p.model, source=str(ckpt.path))
     try:
-        optimizer.load_state_dict(p["optimizer"])
-        if ema is not None and p.get("ema") is not None:
-            ema.load_state_dict(p["ema"])
+        optimizer.load_state_dict(p.optimizer)
+        if ema is not None and p.ema is not None:
+            ema.load_state_dict(p.ema)
     except (KeyError, RuntimeError, ValueError) as exc:
         raise UserError(f"{ckpt.path}: its optimiser or EMA state does not fit this model "
                         f"({str(exc).strip().splitlines()[0]})") from None
-    if scaler is not None and p.get("scaler") is not None:
-        scaler.load_state_dict(p["scaler"])
-    restore_rng(p["rng"])
+    if scaler is not None and p.scaler is not None:
+        scaler.load_state_dict(p.scaler)
+    restore_rng(p.rng)
     memories: list = [None] * groups
-    if p.get("memory") is not None:
+    if p.memory is not None:
         from polarbevdet.model.temporal.memory import TemporalMemory
 
-        mine = p["memory"][ctx.rank]
+        mine = p.memory[ctx.rank]
         states = mine if isinstance(mine, list) else [mine]  # one memory per stream group; a dict: one group
         if len(states) != groups:
             raise UserError(f"{ckpt.path}: holds the memories of {len(states)} stream group(s); this run has "
                             f"train.stream_groups={groups}")
         memories = [None if s is None else TemporalMemory.from_state_dict(s).to(ctx.device) for s in states]
-    return int(p["step"]), float(p.get("elapsed_s", 0.0)), memories
+    return p.step, p.elapsed_s, memories
 
 
 def gather_memories(memories: list, ctx: DistContext) -> list | None:

@@ -68,10 +68,11 @@ class ResultsLoader:
     """`load_results` started now, its `Predictions` (or its error) delivered by `result()`."""
 
     def __init__(self, path: str | os.PathLike, *, split_tokens: Sequence[str], known_tokens: Any, predefined: bool,
-                 max_boxes_per_sample: int = 500, split_name: str = "", fork: bool | None = None) -> None:
+                 max_boxes_per_sample: int = 500, split_name: str = "", fork: bool | None = None,
+                 foreign_hint: str | None = None) -> None:
         load = lambda: load_results(path, split_tokens=split_tokens, known_tokens=known_tokens,  # noqa: E731
                                     predefined=predefined, max_boxes_per_sample=max_boxes_per_sample,
-                                    split_name=split_name)
+                                    split_name=split_name, foreign_hint=foreign_hint)
         self._pid = None
         self._value: Predictions | None = None
         if not (fork_enabled() if fork is None else fork and hasattr(os, "fork")):

@@ -60,21 +60,24 @@ def evaluate_results(
     cfg: DetectionConfig | None = None,
     distance_bins: Sequence[float] | None = None,
     fork: bool | None = None,
+    foreign_hint: str | None = None,
 ) -> EvalResult:
     """Evaluate a nuScenes results file exactly as nuscenes-devkit 1.2.0 `DetectionEval` does.
 
     `split`: a predefined split name, a name of `<version>/splits.json`, or (with `split_file`) a name of that
     file. `fork`: parse the results file in a child process while the GT loads (default: where `os.fork`
-    exists, unless POLARBEV_EVAL_FORK=0); the numbers do not depend on it.
+    exists, unless POLARBEV_EVAL_FORK=0); the numbers do not depend on it. `foreign_hint`: see `load_results`.
     """
     with gc_paused():
         return _evaluate_results(results_path, dataroot=dataroot, version=version, split=split,
-                                 split_file=split_file, cfg=cfg, distance_bins=distance_bins, fork=fork)
+                                 split_file=split_file, cfg=cfg, distance_bins=distance_bins, fork=fork,
+                                 foreign_hint=foreign_hint)
 
 
 def _evaluate_results(results_path: str | os.PathLike, *, dataroot: str | os.PathLike, version: str, split: str,
                       split_file: str | os.PathLike | None, cfg: DetectionConfig | None,
-                      distance_bins: Sequence[float] | None, fork: bool | None) -> EvalResult:
+                      distance_bins: Sequence[float] | None, fork: bool | None,
+                      foreign_hint: str | None = None) -> EvalResult:
     cfg = cfg or DetectionConfig.default()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -83,7 +86,7 @@ def _evaluate_results(results_path: str | os.PathLike, *, dataroot: str | os.Pat
     # the results file is parsed (in a child process where possible) while the GT is read from the tables
     loader = ResultsLoader(results_path, split_tokens=es.sample_tokens, known_tokens=tables.index("sample"),
                            predefined=es.predefined, max_boxes_per_sample=cfg.max_boxes_per_sample,
-                           split_name=split, fork=fork)
+                           split_name=split, fork=fork, foreign_hint=foreign_hint)
     try:
         gt, racks = load_ground_truth(tables, es.sample_tokens)
         ego = lidar_ego_translations(tables, es.sample_tokens)

@@ -108,12 +108,15 @@ def load_results(
     max_boxes_per_sample: int = 500,
     split_name: str = "",
     scope: str | None = None,
+    foreign_hint: str | None = None,
 ) -> Predictions:
     """Validate `path` against the evaluated samples and return its boxes in the devkit's tie order.
 
     `split_tokens`: the evaluated samples (sample-table order). `known_tokens`: every sample token of the
     dataset. `predefined`: the devkit's predefined-split path (boxes follow the file's key order; otherwise
     the sample-table order). `scope`: what messages call the evaluated samples (default "split 'NAME'").
+    `foreign_hint`: the dataroot was not given (e.g. "the default dataroot D (V)"): when no sample token of the file
+    is a sample of it, one line says so and names --dataroot, instead of a violation per token.
     """
     path = str(path)
     source = f"results file {path}"
@@ -133,6 +136,9 @@ def load_results(
     in_split = set(split_tokens)
     violations: list[str] = []
     unknown = [t for t in results if t not in known_tokens]
+    if foreign_hint and unknown and len(unknown) == len(results):
+        raise UserError(f"--results {path}: its sample tokens (e.g. {unknown[0]!r}) are not samples of {foreign_hint}; "
+                        "pass the dataroot the results were made on with --dataroot")
     violations += [f"{source}: sample {t!r} is not in the sample table of the dataset" for t in unknown]
     missing = [t for t in split_tokens if t not in results]
     label = scope or (f"split {split_name!r}" if split_name else "the split")

@@ -9,6 +9,11 @@ A BEV feature map is a tensor (B, C, rows, cols):
 Indices are floor((value - lower) / step); cell centres are lower + (index + 0.5) · step. Both grids have
 one height bin [z_min, z_max) that is collapsed (sum) by the view transformer.
 
+`cell_index(points, binning="truncate")` is the authors' rule instead (facts §3.4, `.long()` of the bin
+coordinate): truncation toward zero, so a coordinate within one step below a lower bound lands in the first bin
+(z ∈ (z_min − Δz, z_max) for the single height bin), and the polar azimuth is atan2 ∈ (−π, π] unwrapped, so
+φ = π (and φ just below π rounding to N_θ) is dropped instead of wrapping to column 0.
+
 The functions here are numpy (float64) references; the model has torch equivalents tested against them.
 """
 
@@ -16,8 +21,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
+
+Binning = Literal["floor", "truncate"]
+BINNINGS: tuple[str, ...] = ("floor", "truncate")
+
+
+def bin_coordinate(u: np.ndarray, binning: Binning) -> np.ndarray:
+    """Continuous bin coordinate -> integer bin (float array): floor, or truncation toward zero (`.long()`)."""
+    if binning == "floor":
+        return np.floor(u)
+    if binning == "truncate":
+        return np.trunc(u)
+    raise ValueError(f"binning '{binning}': expected one of {', '.join(BINNINGS)}")
 
 
 @dataclass(frozen=True)
@@ -51,14 +69,24 @@ class PolarGrid:
         theta = np.where(theta >= math.pi, theta - 2 * math.pi, theta)
         return theta, np.hypot(xy[..., 0], xy[..., 1])
 
-    def cell_index(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """points (N, 3) in the BEV frame -> (row, col, valid). Invalid = outside radius or height range."""
+    def cell_index(self, points: np.ndarray, binning: Binning = "floor") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """points (N, 3) in the BEV frame -> (row, col, valid). Invalid = outside radius or height range (floor), or
+        outside [0, N) after truncation ("truncate", the module docstring)."""
         points = np.asarray(points, dtype=np.float64)  # the reference always bins in float64
+        z = points[:, 2]
+        if binning == "truncate":
+            with np.errstate(invalid="ignore"):
+                theta = np.arctan2(points[:, 1], points[:, 0])  # (-π, π], not wrapped
+                r = np.hypot(points[:, 0], points[:, 1])
+                col = bin_coordinate((theta + math.pi) / self.azimuth_step, binning)
+                row = bin_coordinate((r - self.r_min) / self.radius_step, binning)
+                zi = bin_coordinate((z - self.z_min) / (self.z_max - self.z_min), binning)
+                valid = (col >= 0) & (col < self.n_azimuth) & (row >= 0) & (row < self.n_radius) & (zi == 0)
+            return (np.where(valid, row, 0).astype(np.int64), np.where(valid, col, 0).astype(np.int64), valid)
         theta, r = self.to_polar(points[:, :2])
-        col = np.floor((theta + math.pi) / self.azimuth_step).astype(np.int64)
+        col = bin_coordinate((theta + math.pi) / self.azimuth_step, binning).astype(np.int64)
         col = np.clip(col, 0, self.n_azimuth - 1)  # θ = π - ε may round to N_θ
         row = np.floor((r - self.r_min) / self.radius_step).astype(np.int64)
-        z = points[:, 2]
         valid = (r >= self.r_min) & (row < self.n_radius) & (row >= 0) & (z >= self.z_min) & (z < self.z_max)
         return row, col, valid
 
@@ -96,12 +124,19 @@ class CartesianGrid:
         """(rows, cols) = (N_y, N_x)."""
         return (self.n_y, self.n_x)
 
-    def cell_index(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """points (N, 3) in the BEV frame -> (row, col, valid)."""
+    def cell_index(self, points: np.ndarray, binning: Binning = "floor") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """points (N, 3) in the BEV frame -> (row, col, valid); `binning` as `PolarGrid.cell_index`."""
         points = np.asarray(points, dtype=np.float64)  # the reference always bins in float64
+        z = points[:, 2]
+        if binning == "truncate":
+            with np.errstate(invalid="ignore"):
+                col = bin_coordinate((points[:, 0] - self.x_min) / self.x_step, binning)
+                row = bin_coordinate((points[:, 1] - self.y_min) / self.y_step, binning)
+                zi = bin_coordinate((z - self.z_min) / (self.z_max - self.z_min), binning)
+                valid = (col >= 0) & (col < self.n_x) & (row >= 0) & (row < self.n_y) & (zi == 0)
+            return (np.where(valid, row, 0).astype(np.int64), np.where(valid, col, 0).astype(np.int64), valid)
         col = np.floor((points[:, 0] - self.x_min) / self.x_step).astype(np.int64)
         row = np.floor((points[:, 1] - self.y_min) / self.y_step).astype(np.int64)
-        z = points[:, 2]
         valid = (col >= 0) & (col < self.n_x) & (row >= 0) & (row < self.n_y) & (z >= self.z_min) & (z < self.z_max)
         return row, col, valid
 

@@ -3,7 +3,8 @@
 Binning rule (docs/conventions.md): index = floor((value - lower) / step), cell centre = lower + (index + 0.5)·step.
 Polar: θ = atan2(y, x) wrapped to [-π, π) (θ = π exactly, i.e. atan2(+0, -1), goes to column 0, never dropped),
 column = floor((θ + π) / Δθ) clamped to N_θ - 1 (θ just below π can round up to N_θ),
-row = floor((r - r_min) / Δr).
+row = floor((r - r_min) / Δr). `binning="truncate"` is the authors' `.long()` rule (`grids.bin_coordinate`, the numpy
+reference's docstring): truncation toward zero, θ = atan2 ∈ (-π, π] unwrapped, φ = π dropped.
 
 Agreement with the numpy reference is exact, not approximate:
 - everything is computed in float64 whatever the input dtype (`cell_index(points)` equals the numpy
@@ -22,7 +23,7 @@ import math
 import numpy as np
 import torch
 
-from polarbevdet.geometry.grids import BEVGrid, CartesianGrid, PolarGrid
+from polarbevdet.geometry.grids import BINNINGS, BEVGrid, Binning, CartesianGrid, PolarGrid
 
 # Continuous bin coordinates closer than this to an integer are re-binned by the numpy reference. The float64
 # disagreement between the two atan2 implementations is ≤ 1 ulp of θ, i.e. < 1e-13 in bin units.
@@ -53,15 +54,43 @@ def _ambiguous(u: torch.Tensor, floor_u: torch.Tensor) -> torch.Tensor:
     return (frac < _AMBIGUITY_BAND) | (frac > 1.0 - _AMBIGUITY_BAND)
 
 
-def cell_index(grid: BEVGrid, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """points (..., 3) in the BEV frame -> (row, col, valid), each of shape (...).
-
-    Identical to the numpy `grid.cell_index` on the same points in float64 (see the module docstring).
-    Invalid points (outside the radius/xy or height range, or non-finite) get row = col = 0.
-    """
-    p = points.to(torch.float64)
+def _cell_index_truncated(grid: BEVGrid, p: torch.Tensor):
+    """The authors' `.long()` binning of float64 points (..., 3) -> (row, col, valid, ambiguous or None)."""
     z = p[..., 2]
     if isinstance(grid, PolarGrid):
+        u_col = (torch.atan2(p[..., 1], p[..., 0]) + math.pi) / grid.azimuth_step  # (-π, π] unwrapped
+        u_row = (torch.hypot(p[..., 0], p[..., 1]) - grid.r_min) / grid.radius_step
+        shape = (grid.n_radius, grid.n_azimuth)
+        ambiguous = _ambiguous(u_col, torch.floor(u_col)) | _ambiguous(u_row, torch.floor(u_row))
+    elif isinstance(grid, CartesianGrid):
+        u_col = (p[..., 0] - grid.x_min) / grid.x_step
+        u_row = (p[..., 1] - grid.y_min) / grid.y_step
+        shape = (grid.n_y, grid.n_x)
+        ambiguous = None  # only IEEE-exact operations
+    else:
+        raise TypeError(f"grid must be a PolarGrid or CartesianGrid, got {type(grid).__name__}")
+    col, row = torch.trunc(u_col), torch.trunc(u_row)
+    zi = torch.trunc((z - grid.z_min) / (grid.z_max - grid.z_min))  # one height bin: index 0 only
+    valid = (col >= 0) & (col < shape[1]) & (row >= 0) & (row < shape[0]) & (zi == 0)
+    if ambiguous is not None:
+        ambiguous &= torch.isfinite(u_col) & torch.isfinite(u_row)
+    return row, col, valid, ambiguous
+
+
+def cell_index(grid: BEVGrid, points: torch.Tensor, binning: Binning = "floor"
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """points (..., 3) in the BEV frame -> (row, col, valid), each of shape (...).
+
+    Identical to the numpy `grid.cell_index(points, binning)` on the same points in float64 (see the module
+    docstring). Invalid points (outside the radius/xy or height range, or non-finite) get row = col = 0.
+    """
+    if binning not in BINNINGS:
+        raise ValueError(f"binning '{binning}': expected one of {', '.join(BINNINGS)}")
+    p = points.to(torch.float64)
+    z = p[..., 2]
+    if binning == "truncate":
+        row, col, valid, ambiguous = _cell_index_truncated(grid, p)
+    elif isinstance(grid, PolarGrid):
         theta, r = cartesian_to_polar(p[..., :2])
         u_col = theta.add_(math.pi).div_(grid.azimuth_step)  # ≥ 0 since θ ≥ -π
         u_row = (r - grid.r_min).div_(grid.radius_step)
@@ -76,21 +105,22 @@ def cell_index(grid: BEVGrid, points: torch.Tensor) -> tuple[torch.Tensor, torch
         ambiguous = None  # only IEEE-exact operations: nothing to re-decide
     else:
         raise TypeError(f"grid must be a PolarGrid or CartesianGrid, got {type(grid).__name__}")
-    valid &= (z >= grid.z_min) & (z < grid.z_max)
+    if binning == "floor":
+        valid &= (z >= grid.z_min) & (z < grid.z_max)
+        if ambiguous is not None:
+            ambiguous &= torch.isfinite(u_col) & torch.isfinite(u_row)
     zero = torch.zeros((), dtype=row.dtype, device=row.device)
     row = torch.where(valid, row, zero).to(torch.int64)
     col = torch.where(valid, col, zero).to(torch.int64)
-    if ambiguous is not None:
-        ambiguous &= torch.isfinite(u_col) & torch.isfinite(u_row)
-        if bool(ambiguous.any()):
-            row, col, valid = _rebin_with_reference(grid, p, row, col, valid, ambiguous)
+    if ambiguous is not None and bool(ambiguous.any()):
+        row, col, valid = _rebin_with_reference(grid, p, row, col, valid, ambiguous, binning)
     return row, col, valid
 
 
-def _rebin_with_reference(grid, p, row, col, valid, ambiguous):
+def _rebin_with_reference(grid, p, row, col, valid, ambiguous, binning: Binning = "floor"):
     """Let the numpy reference decide the points that sit (within rounding) on a cell edge."""
     idx = ambiguous.reshape(-1).nonzero().squeeze(1)
-    ref_row, ref_col, ref_valid = grid.cell_index(p.reshape(-1, 3)[idx].cpu().numpy())
+    ref_row, ref_col, ref_valid = grid.cell_index(p.reshape(-1, 3)[idx].cpu().numpy(), binning)
     row, col, valid = row.reshape(-1).clone(), col.reshape(-1).clone(), valid.reshape(-1).clone()
     row[idx] = torch.from_numpy(np.where(ref_valid, ref_row, 0)).to(row.device)
     col[idx] = torch.from_numpy(np.where(ref_valid, ref_col, 0)).to(col.device)
@@ -99,9 +129,9 @@ def _rebin_with_reference(grid, p, row, col, valid, ambiguous):
     return row.reshape(shape), col.reshape(shape), valid.reshape(shape)
 
 
-def flat_cell_index(grid: BEVGrid, points: torch.Tensor) -> torch.Tensor:
+def flat_cell_index(grid: BEVGrid, points: torch.Tensor, binning: Binning = "floor") -> torch.Tensor:
     """points (..., 3) -> (...) int64 flat cell index row·cols + col, or -1 where the point is outside the grid."""
-    row, col, valid = cell_index(grid, points)
+    row, col, valid = cell_index(grid, points, binning)
     flat = row * grid.shape[1] + col
     return torch.where(valid, flat, torch.full_like(flat, -1))
 

@@ -15,7 +15,8 @@ from typing import Sequence
 
 import torch
 
-from polarbevdet.inference.predict import PredictSummary, load_model_for_inference, predict_to_results, resolve_split_infos
+from polarbevdet.data.infofiles.locate import locate_info_file
+from polarbevdet.inference.predict import PredictSummary, load_model_for_inference, predict_to_results
 
 RESULTS_NAME = "results_nusc.json"
 
@@ -85,7 +86,7 @@ def evaluate_checkpoint(
     from polarbevdet.eval.evaluate import evaluate_results
 
     dev = resolve_device(device)
-    info_file = resolve_split_infos(infos, split, dataroot=dataroot, version=version, split_file=split_file)
+    info_file = locate_info_file(infos, split, dataroot=dataroot, version=version, split_file=split_file)
     model, cfg, ckpt = load_model_for_inference(checkpoint, device=dev, use_ema=use_ema)
     records = load_infos(info_file)
     out_path = Path(out_dir) / results_name

@@ -22,7 +22,6 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-from polarbevdet.errors import UserError
 
 
 @dataclass
@@ -35,39 +34,6 @@ class PredictSummary:
     @property
     def samples_per_s(self) -> float:
         return self.samples / max(1e-9, self.seconds)
-
-
-def resolve_split_infos(infos_dir: str | os.PathLike, split: str, *, dataroot: str | os.PathLike,
-                        version: str, split_file: str | os.PathLike | None = None) -> Path:
-    """The info file holding split `split`: infos_<split>.npz, or that of a split with the same scene list
-    (prepare-data writes one file per distinct list: `synth_val` of the synthetic sets is `infos_val.npz`)."""
-    from polarbevdet.data.infofiles.infos import info_path
-    from polarbevdet.data.nuscenes.splits import parse_split_mapping, read_split_file, version_splits_file
-    from polarbevdet.data.nuscenes.tables import read_json_file
-
-    infos_dir = Path(infos_dir)
-    if infos_dir.is_file():
-        return infos_dir
-    if not infos_dir.is_dir():
-        raise UserError(f"--infos {infos_dir}: not found (run `polarbev prepare-data --out {infos_dir}` first)")
-    direct = info_path(infos_dir, split)
-    if direct.is_file():
-        return direct
-    mapping: dict[str, list[str]] = {}
-    if split_file is not None:
-        mapping = read_split_file(split_file)
-    else:
-        f = version_splits_file(dataroot, version)
-        if f.is_file():
-            mapping = parse_split_mapping(read_json_file(f, "splits file"), str(f))
-    scenes = mapping.get(split)
-    if scenes is not None:
-        for name, other in mapping.items():
-            if name != split and list(other) == list(scenes) and info_path(infos_dir, name).is_file():
-                return info_path(infos_dir, name)
-    have = ", ".join(sorted(p.name for p in infos_dir.glob("infos_*.npz"))) or "none"
-    raise UserError(f"--infos {infos_dir}: no info file for split {split!r} (there: {have}); run prepare-data "
-                    f"with --splits {split}")
 
 
 def load_model_for_inference(checkpoint: "str | os.PathLike | Checkpoint", *, device: torch.device, use_ema: bool = True):
@@ -120,8 +86,9 @@ def predict_to_results(
     from polarbevdet.inference.results import batch_to_nuscenes, write_results
     from polarbevdet.utils.progress import progress as progress_bar
 
-    if batch_size <= 0:
-        raise UserError(f"--batch-size {batch_size}: expected a positive integer")
+    from polarbevdet.utils.checks import positive_int
+
+    positive_int("--batch-size", batch_size)
     device = device or next(model.parameters()).device
     dataset = DetectionDataset(records, dataroot=dataroot, cfg=cfg, train=False, with_depth=False)
     temporal = bool(getattr(model, "is_temporal", False))

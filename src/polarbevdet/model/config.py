@@ -36,6 +36,13 @@ FrustumPlacement = Literal["centre", "official"]
 NanVelocity = Literal["ignore", "zero"]
 TemporalAlignMode = Literal["direct", "recursive"]
 StereoStartMode = Literal["skip", "self"]
+ChannelOrder = Literal["rgb", "bgr"]
+ImageAugMatrix = Literal["exact", "official"]
+BEVBinning = Literal["floor", "truncate"]
+SamplePositions = Literal["centre", "edge"]
+OuterPadding = Literal["inside", "zeros"]
+TimeChannel = Literal["timestamps", "frames"]
+StereoPixelGrid = Literal["centre", "official"]
 
 
 @dataclass
@@ -50,6 +57,9 @@ class ImageEncoderConfig:
     # torchvision weights: from scratch only; ~5x cheaper on a CPU, half the cost of the tiny encoder)
     stem: StemKind = "conv7"
     channels_last: bool = False  # run the encoder in NHWC memory layout (faster oneDNN convolutions on CPUs)
+    # "bgr": the authors' input: mmcv's imnormalize(to_rgb=True) on PIL's RGB array swaps R and B before the RGB
+    # mean/std, so their networks see (B - 123.675)/58.395, (G - ...), (R - 103.53)/57.375 (model.inputs)
+    channel_order: ChannelOrder = "rgb"
 
 
 @dataclass
@@ -84,19 +94,22 @@ class DepthConfig:
 
 @dataclass
 class GridConfig:
+    """The BEV grid of a model; its defaults are the grid classes' own (`geometry.grids`: the paper's polar
+    256 azimuth x 64 radius bins over 0-51.2 m and its Cartesian twin 128 x 128 over ±51.2 m), written once there."""
+
     kind: GridKind = "polar"
-    n_azimuth: int = 256  # polar columns
-    n_radius: int = 64  # polar rows
-    r_min: float = 0.0
-    r_max: float = 51.2
-    n_x: int = 128  # Cartesian columns
-    n_y: int = 128  # Cartesian rows
-    x_min: float = -51.2
-    x_max: float = 51.2
-    y_min: float = -51.2
-    y_max: float = 51.2
-    z_min: float = -10.0
-    z_max: float = 10.0
+    n_azimuth: int = PolarGrid.n_azimuth  # polar columns
+    n_radius: int = PolarGrid.n_radius  # polar rows
+    r_min: float = PolarGrid.r_min
+    r_max: float = PolarGrid.r_max
+    n_x: int = CartesianGrid.n_x  # Cartesian columns
+    n_y: int = CartesianGrid.n_y  # Cartesian rows
+    x_min: float = CartesianGrid.x_min
+    x_max: float = CartesianGrid.x_max
+    y_min: float = CartesianGrid.y_min
+    y_max: float = CartesianGrid.y_max
+    z_min: float = PolarGrid.z_min  # (the same z window for both kinds)
+    z_max: float = PolarGrid.z_max
     circular_azimuth: bool = True  # periodic padding along θ for polar maps (official code: zero padding)
 
     def build(self) -> PolarGrid | CartesianGrid:
@@ -118,6 +131,9 @@ class ViewTransformerConfig:
     cache_plan: bool = True
     # frustum columns at feature-cell centres ("centre") or end-aligned as the official code ("official")
     frustum_placement: FrustumPlacement = "centre"
+    # BEV cell of a lifted point: "floor" (θ = π wraps to column 0) or "truncate" (the authors' `.long()`: φ = π
+    # dropped, z ∈ (z_min - Δz, z_max) kept in the single height bin; geometry.grids_torch.cell_index)
+    binning: BEVBinning = "floor"
 
 
 @dataclass
@@ -151,6 +167,15 @@ class TemporalConfig:
     # "direct": each history map keeps its own pose, aligned once to the current frame; "recursive": the
     # authors' aligned maps re-warped every step (compounding resampling)
     align_mode: TemporalAlignMode = "direct"
+    # where the current cells are sampled in the previous map: "centre" (cell centres, the pooling's convention) or
+    # "edge" (the authors' gen_grid: −π + iΔθ, r_min + jΔr, integers taken as positions in both maps)
+    sample_positions: SamplePositions = "centre"
+    # beyond the outermost sample positions: "inside" (rows clamped, zero only past r_max / outside the square) or
+    # "zeros" (the authors' grid_sample zero padding: the last row blends with zeros; polar columns follow
+    # grid.circular_azimuth)
+    outer_padding: OuterPadding = "inside"
+    # the time channel: "timestamps" (Δt of the key frames in s) or "frames" (Δframes × 0.5 s, the authors')
+    time_channel: TimeChannel = "timestamps"
 
 
 @dataclass
@@ -168,6 +193,9 @@ class StereoConfig:
     sigma: float = 2.0  # Gaussian suppression around each chosen bin, in bins
     # no previous frame (start of a sequence): "skip" adds no stereo term; "self" matches a copy of the frame (authors)
     start_mode: StereoStartMode = "skip"
+    # the stride-s pixel grid: "centre" (cell j at pixel s·j + s/2 − ½, integer pixels are centres) or "official"
+    # (the authors': s·j + s/2, sampled at u′/W·2 − 1: pixel centres at +½; docs/stereo.md)
+    pixel_grid: StereoPixelGrid = "centre"
 
 
 @dataclass
@@ -217,6 +245,10 @@ class DataConfig:
     depth_stride: int = 16  # LiDAR depth target cell = image-neck feature cell
     # unknown (NaN) GT velocity: "ignore" leaves it out of the loss; "zero" trains it as 0 m/s (the authors')
     nan_velocity: NanVelocity = "ignore"
+    # how the model reads `post_T_img`: "exact" (pixel centres at integers, as the data layer writes it) or
+    # "official" (the authors' BEVDet post_rot/post_tran, written for pixel corners and applied to the intrinsics'
+    # centres: T(½)·post_T_img·T(−½), model.inputs); the images are unchanged
+    image_aug_matrix: ImageAugMatrix = "exact"
 
 
 @dataclass
@@ -419,6 +451,13 @@ def official_switches(cfg: ModelConfig) -> ModelConfig:
     cfg.data.nan_velocity = "zero"
     cfg.temporal.align_mode = "recursive"  # the authors' compounding re-warp (temporal fusion's switch)
     cfg.stereo.start_mode = "self"  # a sequence's first frame matched against itself (the authors' memory refill)
+    cfg.stereo.pixel_grid = "official"  # the stride-4 grid at 4j + 2, sampled at u'/W·2 - 1
+    cfg.temporal.sample_positions = "edge"  # gen_grid: -π + iΔθ, jΔr
+    cfg.temporal.outer_padding = "zeros"  # grid_sample's zero padding
+    cfg.temporal.time_channel = "frames"  # Δframes x 0.5 s
+    cfg.view_transformer.binning = "truncate"  # `.long()`: φ = π dropped, their z window
+    cfg.image_encoder.channel_order = "bgr"  # imnormalize(to_rgb=True) of PIL's RGB
+    cfg.data.image_aug_matrix = "official"  # BEVDet's post_rot / post_tran
     return cfg
 
 

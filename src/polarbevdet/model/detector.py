@@ -37,6 +37,7 @@ from torch import nn
 
 from polarbevdet.data.loading.batch import Batch
 from polarbevdet.model.depth_net import depth_loss
+from polarbevdet.model.inputs import ModelInputs
 from polarbevdet.model.precision import float32_region, to_float32
 from polarbevdet.model.sae import SAE_POSITIONS
 from polarbevdet.model.temporal.memory import TemporalMemory
@@ -75,14 +76,17 @@ class BEVDetector(nn.Module):
         depth_rounding: str = "nearest",
         head_weight: float = 1.0,
         aux_weight: float = 1.0,
+        inputs: ModelInputs | None = None,
     ) -> None:
         """Submodules are built by the caller (`build_model`). `temporal`, if given (a
         `model.temporal.TemporalFusion`), is called as `temporal(bev (B, C, rows, cols), global_T_bev=,
         timestamps=, sequence_start=, memory=, use_history=) -> ((B, C', rows, cols), next memory)` between the
         BEV pre-processing and the BEV encoder. `sae_position` is one of `SAE_POSITIONS`; with `sae=None` it must be "none" (or is ignored
         when "none"). `stereo` (a `model.stereo.TemporalStereo`, temporal models only) adds the temporal-stereo
-        term to the depth logits."""
+        term to the depth logits. `inputs` (`model.inputs.ModelInputs`): the authors' input conventions (channel
+        order, image-augmentation matrix), applied to the batch's images and geometry; None: ours (unchanged)."""
         super().__init__()
+        self.inputs = inputs if inputs is not None else ModelInputs()
         if sae_position not in SAE_POSITIONS:
             raise ValueError(f"sae_position '{sae_position}': expected one of {', '.join(SAE_POSITIONS)}")
         if (sae is None) != (sae_position == "none"):
@@ -110,6 +114,7 @@ class BEVDetector(nn.Module):
     def encode_images(self, images: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
         """(B, N, 3, H, W) -> (encoder levels 4 x (B·N, c_i, H/s_i, W/s_i), features (B, N, C_img, H/16, W/16))."""
         b, n = images.shape[:2]
+        images = self.inputs.images(images)  # B, N, 3, H, W  (the authors' channel order with channel_order=bgr)
         levels = self.image_encoder(images.flatten(0, 1))  # 4 x (B·N, c_i, H/s_i, W/s_i)
         feats = self.image_neck(levels)  # B·N, C_img, Hf, Wf
         return levels, feats.reshape(b, n, *feats.shape[1:])
@@ -173,7 +178,7 @@ class BEVDetector(nn.Module):
             raise ValueError("this detector is single-frame (no temporal fusion): it takes no memory")
         if self.temporal is not None and batch.sequence_start is None:
             raise ValueError("a temporal model needs batch.sequence_start (data.dataset.collate sets it)")
-        geometry = batch.geometry
+        geometry = self.inputs.geometry(batch.geometry)  # the authors' post_T_img with image_aug_matrix=official
         levels, image_features = self.encode_images(batch.images)  # 4 x (B·N, ...), (B, N, C_img, Hf, Wf)
         depth_logits, context = self.depth_net(image_features, geometry)  # B, N, D, Hf, Wf / B, N, C, Hf, Wf
         stereo_logits = stereo_state = None
@@ -200,15 +205,21 @@ class BEVDetector(nn.Module):
                               stereo_logits=stereo_logits)
 
     # --------------------------------------------------------------------------------------------- loss
-    def loss(self, batch: Batch, out: DetectorOutput, *,
-             heatmap_normalizer: torch.Tensor | float | None = None) -> dict[str, torch.Tensor]:
-        """Weighted loss terms (sum them for the objective), float32 with autocast off whatever the step's precision
-        (`model.precision.POLICY`). `heatmap_normalizer`: see `CenterHead.loss`."""
-        with float32_region(out.depth_probs.device):
-            return self._loss(batch, out, heatmap_normalizer=heatmap_normalizer)
+    def heatmap_peaks(self, batch: Batch) -> torch.Tensor | None:
+        """The focal-loss normaliser of this batch (heatmap cells equal to 1), or None without a head: the engine
+        averages it over micro-batches and processes (`engine.step.heatmap_normalizer`)."""
+        return None if self.head is None else self.head.count_peaks(batch.gt_boxes, batch.gt_labels)
 
-    def _loss(self, batch: Batch, out: DetectorOutput, *,
-              heatmap_normalizer: torch.Tensor | float | None) -> dict[str, torch.Tensor]:
+    def loss(self, batch: Batch, out: DetectorOutput, *, heatmap_normalizer: torch.Tensor | float | None = None,
+             velocity_weight: float | None = None) -> dict[str, torch.Tensor]:
+        """Weighted loss terms (sum them for the objective), float32 with autocast off whatever the step's precision
+        (`model.precision.POLICY`). `heatmap_normalizer`, `velocity_weight` (this step's weight of the velocity
+        term, the engine's phase): see `CenterHead.loss`."""
+        with float32_region(out.depth_probs.device):
+            return self._loss(batch, out, heatmap_normalizer=heatmap_normalizer, velocity_weight=velocity_weight)
+
+    def _loss(self, batch: Batch, out: DetectorOutput, *, heatmap_normalizer: torch.Tensor | float | None,
+              velocity_weight: float | None) -> dict[str, torch.Tensor]:
         losses: dict[str, torch.Tensor] = {}
         if batch.depth_target is not None and self.depth_loss_weight > 0:
             target = batch.depth_target.to(out.depth_probs.device)
@@ -216,7 +227,7 @@ class BEVDetector(nn.Module):
                 out.depth_probs, target, bins=self.view_transformer.depth_bins, rounding=self.depth_rounding)
         if self.head is not None and out.head_out is not None and self.head_weight > 0:
             for k, v in self.head.loss(out.head_out, batch.gt_boxes, batch.gt_labels,
-                                       heatmap_normalizer=heatmap_normalizer).items():
+                                       heatmap_normalizer=heatmap_normalizer, velocity_weight=velocity_weight).items():
                 losses[k] = self.head_weight * v
         if self.aux_head is not None and out.aux_out is not None and self.aux_weight > 0:
             image_size = tuple(batch.images.shape[-2:])
@@ -263,7 +274,8 @@ def build_model(cfg) -> BEVDetector:
     vt = ViewTransformer(grid=grid, depth_bins=cfg.depth.bins(), image_size=tuple(cfg.data.image_size),
                          feature_size=cfg.feature_size, fast_pooling=cfg.view_transformer.fast_pooling,
                          cache_plan=cfg.view_transformer.cache_plan,
-                         frustum_placement=cfg.view_transformer.frustum_placement)
+                         frustum_placement=cfg.view_transformer.frustum_placement,
+                         binning=cfg.view_transformer.binning)
     c = cfg.depth.context_channels
     pre = build_bev_preprocess(cfg.bev_encoder, channels=c, circular_azimuth=circular)
     temporal = build_temporal_fusion(cfg.temporal, grid=grid, in_channels=c, circular_azimuth=circular)
@@ -300,4 +312,7 @@ def build_model(cfg) -> BEVDetector:
                        temporal=temporal, stereo=stereo,
                        head=head, aux_head=aux, depth_loss_weight=cfg.depth.loss_weight,
                        depth_rounding=cfg.depth.target_rounding, head_weight=cfg.head.weight,
-                       aux_weight=cfg.aux2d.weight if cfg.aux2d.enabled else 0.0)
+                       aux_weight=cfg.aux2d.weight if cfg.aux2d.enabled else 0.0,
+                       inputs=ModelInputs(channel_order=cfg.image_encoder.channel_order,
+                                          image_aug_matrix=cfg.data.image_aug_matrix, mean=tuple(cfg.data.mean),
+                                          std=tuple(cfg.data.std)))

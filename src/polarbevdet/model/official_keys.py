@@ -143,18 +143,21 @@ def _custom_resnet(prefix: str, cin: int, layers: tuple[int, ...], channels: tup
 
 
 _RESNET = {"resnet18": ("basic", (2, 2, 2, 2)), "resnet34": ("basic", (3, 4, 6, 3)),
-           "resnet50": ("bottleneck", (3, 4, 6, 3)), "resnet101": ("bottleneck", (3, 4, 23, 3))}
+           "resnet50": ("bottleneck", (3, 4, 6, 3)), "resnet101": ("bottleneck", (3, 4, 23, 3)),
+           "tiny": ("basic", (1, 1, 1, 1))}  # tiny: the same naming, one block per stage (small test models)
 
 
-def _mmdet_resnet(prefix: str, arch: str, out: dict[str, Shape]) -> list[int]:
-    """mmdet ResNet (= torchvision names); returns the output channels of layer1..4."""
+def _mmdet_resnet(prefix: str, arch: str, out: dict[str, Shape],
+                  widths: tuple[int, ...] = (64, 128, 256, 512)) -> list[int]:
+    """mmdet ResNet (= torchvision names, conv7 stem); returns the output channels of layer1..4. `widths`: the
+    planes of layer1..4 (the ResNets' 64·2^i; `arch="tiny"`: `image_encoder.tiny_widths`, stem = widths[0])."""
     kind, blocks = _RESNET[arch]
     exp = 4 if kind == "bottleneck" else 1
-    _conv(f"{prefix}.conv1", 64, 3, 7, out, bias=False)
-    _bn(f"{prefix}.bn1", 64, out)
-    cin, outs = 64, []
+    _conv(f"{prefix}.conv1", widths[0], 3, 7, out, bias=False)
+    _bn(f"{prefix}.bn1", widths[0], out)
+    cin, outs = widths[0], []
     for i, n in enumerate(blocks):
-        planes = 64 * 2**i
+        planes = widths[i]
         for j in range(n):
             p = f"{prefix}.layer{i + 1}.{j}"
             if kind == "bottleneck":
@@ -188,7 +191,9 @@ def official_state_dict_spec(cfg, *, stereo: bool = True) -> dict[str, Shape]:
     """The authors' state-dict keys and shapes for a `ModelConfig`'s sizes (R50/R101 backbones; the temporal
     convs for `temporal.history_frames` (their history_cat_num); the stereo branch with `stereo`)."""
     out: dict[str, Shape] = {}
-    level_channels = _mmdet_resnet("img_backbone", cfg.image_encoder.arch, out)
+    enc = cfg.image_encoder
+    widths = tuple(enc.tiny_widths) if enc.arch == "tiny" else (64, 128, 256, 512)
+    level_channels = _mmdet_resnet("img_backbone", enc.arch, out, widths)
     cpl = cfg.image_neck.channels_per_level
     _second_fpn("img_neck", level_channels, [0.25, 0.5, 1, 2], cpl, out)
     c_img, mid, c, d = cpl * len(level_channels), cfg.depth.mid_channels, cfg.depth.context_channels, cfg.depth.num_bins

@@ -35,6 +35,8 @@ from polarbevdet.model.temporal.stereo_memory import StereoMemory
 
 StartMode = Literal["skip", "self"]
 START_MODES: tuple[str, ...] = ("skip", "self")
+PixelGrid = Literal["centre", "official"]
+PIXEL_GRIDS: tuple[str, ...] = ("centre", "official")
 L2_EPS = 1e-5  # the authors' F.normalize eps
 SUPPRESS_EPS = 1e-5  # log(1 - g + eps), the authors' stereo_eps
 CHOSEN = -1000.0  # added to a chosen bin's log-probability: never chosen twice (the authors' value)
@@ -149,12 +151,18 @@ class TemporalStereo(nn.Module):
         sigma: float = 2.0,
         start_mode: StartMode = "skip",
         reference: bool = False,
+        pixel_grid: PixelGrid = "centre",
     ) -> None:
         """`bin_centres` (D,): the metric depth of each bin's hypothesis (the bin's centre under the depth target's
-        rounding); `image_size` (H, W) of the network input; `reference`: the dense cost volume (tests)."""
+        rounding); `image_size` (H, W) of the network input; `reference`: the dense cost volume (tests);
+        `pixel_grid`: "centre" (ours) or "official" (the authors' stride grid, half a pixel on: `stereo_cost`)."""
         super().__init__()
         if start_mode not in START_MODES:
             raise ValueError(f"start_mode '{start_mode}': expected one of {', '.join(START_MODES)}")
+        if pixel_grid not in PIXEL_GRIDS:
+            raise ValueError(f"pixel_grid '{pixel_grid}': expected one of {', '.join(PIXEL_GRIDS)}")
+        self.pixel_grid = pixel_grid
+        self.pixel_offset = 0.5 if pixel_grid == "official" else 0.0  # stereo_cost's δ
         if feature_stride % stride or channels % groups or not 1 <= hypotheses <= len(bin_centres) or sigma <= 0:
             raise ValueError(f"stereo: stride {stride} must divide {feature_stride}, {groups} groups must divide "
                              f"{channels} channels, 1 <= {hypotheses} hypotheses <= {len(bin_centres)} bins, "
@@ -173,7 +181,8 @@ class TemporalStereo(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"hypotheses={self.hypotheses}, groups={self.groups}, sigma={self.sigma}, "
-                f"stride={self.neck.stride}, channels={self.neck.out_channels}, start_mode={self.start_mode}")
+                f"stride={self.neck.stride}, channels={self.neck.out_channels}, start_mode={self.start_mode}, "
+                f"pixel_grid={self.pixel_grid}")
 
     def features(self, levels: Sequence[torch.Tensor], batch_size: int) -> torch.Tensor:
         """Encoder levels (B·N, c_i, H/s_i, W/s_i), detached here -> stereo features (B, N, C, H/s, W/s)."""
@@ -217,7 +226,7 @@ class TemporalStereo(nn.Module):
                            bev_T_cam=pick(prev.bev_T_cam)), pick(prev.global_T_bev))  # R, M, N, 3, 3 / R, M, N, 3
         volume_fn = cost_volume_reference if self.reference else cost_volume
         volume = volume_fn(pick(features), pick(prev.features), lin, tau, depth, groups=self.groups,
-                           image_size=self.image_size)  # R, N, G, K, Hs, Ws
+                           image_size=self.image_size, pixel_offset=self.pixel_offset)  # R, N, G, K, Hs, Ws
         r, _, g, k, hs, ws = volume.shape
         score = self.similarity_net(volume.reshape(r * n, g, k, hs, ws)).reshape(r * n, k, hs, ws)  # R·N, K, Hs, Ws
         score = F.avg_pool2d(score, self.pool).reshape(r, n, k, hf, wf)  # R, N, K, Hf, Wf
@@ -245,7 +254,7 @@ def build_stereo(cfg, *, in_channels: Sequence[int], in_strides: Sequence[int]) 
                           image_size=tuple(cfg.data.image_size), stride=s.stride,
                           neck_channels_per_level=s.neck_channels_per_level, neck_mid_channels=s.neck_mid_channels,
                           channels=s.channels, hypotheses=s.hypotheses, groups=s.groups, sigma=s.sigma,
-                          start_mode=s.start_mode)
+                          start_mode=s.start_mode, pixel_grid=s.pixel_grid)
 
 
 __all__ = ["START_MODES", "StereoNeck", "TemporalStereo", "build_stereo", "interpolate_hypotheses",

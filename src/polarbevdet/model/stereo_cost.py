@@ -14,6 +14,9 @@ Pure functions, device-agnostic torch. Frames and pixels: docs/conventions.md; t
 3. **Sampling** the previous stride-s features (H_s × W_s, cell j centred at pixel (j + ½)s − ½) bilinearly at
    x = (u' + ½)/s − ½, y = (v' + ½)/s − ½, zeros beyond the outer cell centres (grid_sample's
    align_corners=False, padding "zeros").
+   `pixel_offset` δ (`stereo.pixel_grid`): 0 above; ½ is the authors' grid (their pixel centres at +½): the
+   current cell j at pixel s·j + s/2, validity u' ∈ (0, W), sampling at x = u'/s − ½ (their u'/W·2 − 1 with
+   align_corners=False). In general: cell centre (j + ½)s − ½ + δ, u' ∈ (−½ + δ, W − ½ + δ), x = (u' + ½ − δ)/s − ½.
 4. **Group-wise correlation**: channels split into G groups, cost_g = Σ_{c in group g} f_cur,c · f_prev,c
    (the features are L2-normalised, so Σ_g cost_g is the cosine similarity). A point seen by several previous
    cameras gets the mean over them; a point seen by none gets 0.
@@ -61,11 +64,14 @@ def stereo_projection(cur: CameraGeometry, cur_global_T_bev: torch.Tensor, prev:
 
 
 def stride_pixels(image_size: tuple[int, int], stride_size: tuple[int, int], *,
-                  device: torch.device | str | None = None) -> torch.Tensor:
-    """(H_s·W_s, 3) float64 homogeneous augmented-image pixels (u, v, 1) of the stride-s cell centres, row-major."""
+                  device: torch.device | str | None = None, pixel_offset: float = 0.0) -> torch.Tensor:
+    """(H_s·W_s, 3) float64 homogeneous augmented-image pixels (u, v, 1) of the stride-s cell centres, row-major
+    (+ `pixel_offset`: ½ for the authors' grid, the module doc)."""
     (h, w), (hs, ws) = image_size, (int(stride_size[0]), int(stride_size[1]))  # ints, also from a traced shape
     u = (torch.arange(ws, dtype=torch.float64, device=device) + 0.5) * (w / ws) - 0.5  # W_s
     v = (torch.arange(hs, dtype=torch.float64, device=device) + 0.5) * (h / hs) - 0.5  # H_s
+    if pixel_offset:
+        u, v = u + pixel_offset, v + pixel_offset
     vv, uu = torch.meshgrid(v, u, indexing="ij")  # H_s, W_s
     return torch.stack([uu, vv, torch.ones_like(uu)], dim=-1).reshape(-1, 3)  # H_s·W_s, 3
 
@@ -82,9 +88,12 @@ def project_points(lin: torch.Tensor, tau: torch.Tensor, pixels: torch.Tensor,
 
 
 def _valid_and_cells(u: torch.Tensor, v: torch.Tensor, z: torch.Tensor, image_size: tuple[int, int],
-                     stride_size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                     stride_size: tuple[int, int], pixel_offset: float = 0.0
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(valid, x, y): the module doc's steps 2-3; x, y fractional cells of the previous stride-s map."""
     (h, w), (hs, ws) = image_size, stride_size
+    if pixel_offset:  # the authors' grid: pixel p of theirs is our p - δ
+        u, v = u - pixel_offset, v - pixel_offset
     valid = (z > MIN_DEPTH) & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
     return valid, (u + 0.5) * (ws / w) - 0.5, (v + 0.5) * (hs / h) - 0.5
 
@@ -106,7 +115,8 @@ def bilinear_gather(flat: torch.Tensor, base: torch.Tensor, x: torch.Tensor, y: 
 
 
 def cost_volume(cur_features: torch.Tensor, prev_features: torch.Tensor, lin: torch.Tensor, tau: torch.Tensor,
-                depths: torch.Tensor, *, groups: int, image_size: tuple[int, int]) -> torch.Tensor:
+                depths: torch.Tensor, *, groups: int, image_size: tuple[int, int],
+                pixel_offset: float = 0.0) -> torch.Tensor:
     """Group-wise correlation of the current features with the previous frame's at every hypothesis.
 
     cur_features (B, N, C, H_s, W_s) (gradients flow), prev_features (B, M, C, H_s, W_s) (detached), lin / tau from
@@ -115,17 +125,19 @@ def cost_volume(cur_features: torch.Tensor, prev_features: torch.Tensor, lin: to
     `model.precision.POLICY`).
     """
     with float32_region(cur_features.device):
-        return _cost_volume(cur_features, prev_features, lin, tau, depths, groups=groups, image_size=image_size)
+        return _cost_volume(cur_features, prev_features, lin, tau, depths, groups=groups, image_size=image_size,
+                            pixel_offset=pixel_offset)
 
 
 def _cost_volume(cur_features: torch.Tensor, prev_features: torch.Tensor, lin: torch.Tensor, tau: torch.Tensor,
-                 depths: torch.Tensor, *, groups: int, image_size: tuple[int, int]) -> torch.Tensor:
+                 depths: torch.Tensor, *, groups: int, image_size: tuple[int, int],
+                 pixel_offset: float = 0.0) -> torch.Tensor:
     cur_features = cur_features.to(torch.promote_types(cur_features.dtype, torch.float32))
     b, n, c, hs, ws = cur_features.shape
     m, k = prev_features.shape[1], depths.shape[2]
     if c % groups:
         raise ValueError(f"{c} stereo channels do not split into {groups} groups")
-    pixels = stride_pixels(image_size, (hs, ws), device=lin.device)  # P, 3
+    pixels = stride_pixels(image_size, (hs, ws), device=lin.device, pixel_offset=pixel_offset)  # P, 3
     d = depths.reshape(b, n, k, hs * ws)  # B, N, K, P
     cur_flat = cur_features.permute(0, 1, 3, 4, 2).reshape(-1, c)  # B·N·H_s·W_s, C
     prev = prev_features.to(cur_features.dtype)  # B, M, C, H_s, W_s
@@ -133,7 +145,7 @@ def _cost_volume(cur_features: torch.Tensor, prev_features: torch.Tensor, lin: t
     count = torch.zeros(b * n * k * hs * ws, dtype=torch.int64, device=cur_features.device)  # B·N·K·P
     for cam in range(m):
         u, v, z = project_points(lin[:, cam], tau[:, cam], pixels, d)  # B, N, K, P each
-        valid, x, y = _valid_and_cells(u, v, z, image_size, (hs, ws))
+        valid, x, y = _valid_and_cells(u, v, z, image_size, (hs, ws), pixel_offset)
         point = valid.reshape(-1).nonzero().squeeze(1)  # V  flat (b, n, k, p) of the valid points
         if point.numel() == 0:
             continue
@@ -158,26 +170,26 @@ def _cost_volume(cur_features: torch.Tensor, prev_features: torch.Tensor, lin: t
 
 def cost_volume_reference(cur_features: torch.Tensor, prev_features: torch.Tensor, lin: torch.Tensor,
                           tau: torch.Tensor, depths: torch.Tensor, *, groups: int,
-                          image_size: tuple[int, int]) -> torch.Tensor:
+                          image_size: tuple[int, int], pixel_offset: float = 0.0) -> torch.Tensor:
     """The obviously-correct dense version of `cost_volume`: for every (previous m, current n) camera pair,
     F.grid_sample of the whole previous map at every hypothesis point, masked by validity, averaged over m."""
     with float32_region(cur_features.device):
         return _cost_volume_reference(cur_features, prev_features, lin, tau, depths, groups=groups,
-                                      image_size=image_size)
+                                      image_size=image_size, pixel_offset=pixel_offset)
 
 
 def _cost_volume_reference(cur_features: torch.Tensor, prev_features: torch.Tensor, lin: torch.Tensor,
                            tau: torch.Tensor, depths: torch.Tensor, *, groups: int,
-                           image_size: tuple[int, int]) -> torch.Tensor:
+                           image_size: tuple[int, int], pixel_offset: float = 0.0) -> torch.Tensor:
     cur_features = cur_features.to(torch.promote_types(cur_features.dtype, torch.float32))
     b, n, c, hs, ws = cur_features.shape
     m, k = prev_features.shape[1], depths.shape[2]
-    pixels = stride_pixels(image_size, (hs, ws), device=lin.device)  # P, 3
+    pixels = stride_pixels(image_size, (hs, ws), device=lin.device, pixel_offset=pixel_offset)  # P, 3
     out = cur_features.new_zeros(b, n, groups, k, hs, ws)
     count = cur_features.new_zeros(b, n, 1, k, hs, ws)
     for cam in range(m):
         u, v, z = project_points(lin[:, cam], tau[:, cam], pixels, depths.reshape(b, n, k, hs * ws))  # B, N, K, P
-        valid, x, y = _valid_and_cells(u, v, z, image_size, (hs, ws))
+        valid, x, y = _valid_and_cells(u, v, z, image_size, (hs, ws), pixel_offset)
         for ci in range(n):
             gx = (2 * x[:, ci] + 1) / ws - 1  # B, K, P  normalised, align_corners=False
             gy = (2 * y[:, ci] + 1) / hs - 1

@@ -1,7 +1,8 @@
 """The LSS view transformer with one code path for the polar and the Cartesian grid (paper §"Polar View Transformer").
 
 lift:  frustum points (u, v, d) of every feature cell and depth bin -> BEV frame (`frustum.frustum_to_bev`);
-bin:   BEV point -> grid cell (polar: θ = atan2(y, x), r = |xy|; Cartesian: x, y), height range collapsed;
+bin:   BEV point -> grid cell (polar: θ = atan2(y, x), r = |xy|; Cartesian: x, y), height range collapsed; by
+       floor (θ = π wraps to column 0) or the authors' truncation (`binning="truncate"`, `grids_torch.cell_index`);
 splat: out[b, :, cell] = Σ depth · context over the points of the cell (sum pooling, paper eq. 4–5, `bev_pool`).
 
 The binning (a `PoolingPlan`) depends only on the geometry values. It is cached, keyed on the exact values of
@@ -19,7 +20,7 @@ import torch
 from torch import nn
 
 from polarbevdet.data.loading.batch import CameraGeometry
-from polarbevdet.geometry.grids import BEVGrid, CartesianGrid, PolarGrid
+from polarbevdet.geometry.grids import BINNINGS, BEVGrid, Binning, CartesianGrid, PolarGrid
 from polarbevdet.geometry.grids_torch import flat_cell_index
 from polarbevdet.model.bev_pool import PoolingPlan, bev_pool, bev_pool_naive, make_plan
 from polarbevdet.model.frustum import DepthBins, Placement, frustum_to_bev, make_frustum
@@ -36,6 +37,7 @@ class ViewTransformer(nn.Module):
         fast_pooling: sparse-product pooling (True) or the materialising reference (False).
         cache_plan: keep the binning of the last `cache_size` geometries.
         frustum_placement: "centre" (feature-cell centres) or "official" (end-aligned linspace); see frustum.py.
+        binning: "floor" or "truncate" (the authors' `.long()`), `geometry.grids_torch.cell_index`.
     """
 
     def __init__(
@@ -49,10 +51,14 @@ class ViewTransformer(nn.Module):
         cache_plan: bool = True,
         frustum_placement: Placement = "centre",
         cache_size: int = 1,
+        binning: Binning = "floor",
     ) -> None:
         super().__init__()
         if not isinstance(grid, (PolarGrid, CartesianGrid)):
             raise TypeError(f"grid must be a PolarGrid or CartesianGrid, got {type(grid).__name__}")
+        if binning not in BINNINGS:
+            raise ValueError(f"binning '{binning}': expected one of {', '.join(BINNINGS)}")
+        self.binning = binning
         self.grid = grid
         self.depth_bins = depth_bins
         self.image_size = (int(image_size[0]), int(image_size[1]))
@@ -78,7 +84,8 @@ class ViewTransformer(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"grid={self.grid}, depth_bins={self.depth_bins}, image_size={self.image_size}, "
-                f"feature_size={self.feature_size}, fast_pooling={self.fast_pooling}, cache_plan={self.cache_plan}")
+                f"feature_size={self.feature_size}, fast_pooling={self.fast_pooling}, cache_plan={self.cache_plan}, "
+                f"binning={self.binning}")
 
     # -- geometry ------------------------------------------------------------------------------------
     def bev_points(self, geometry: CameraGeometry) -> torch.Tensor:
@@ -88,7 +95,7 @@ class ViewTransformer(nn.Module):
     @torch.no_grad()
     def cells(self, geometry: CameraGeometry) -> torch.Tensor:
         """(B, N, D, Hf, Wf) int64 grid cell row·cols + col of every frustum point, -1 outside the grid."""
-        return flat_cell_index(self.grid, self.bev_points(geometry))
+        return flat_cell_index(self.grid, self.bev_points(geometry), self.binning)
 
     def plan(self, geometry: CameraGeometry) -> PoolingPlan:
         """The (cached) pooling plan of this geometry."""
@@ -110,6 +117,7 @@ class ViewTransformer(nn.Module):
             self.image_size,
             self.feature_size,
             self.frustum_placement,
+            self.binning,
         )
 
     def _lookup(self, geometry: CameraGeometry, want_plan: bool) -> PoolingPlan | torch.Tensor:

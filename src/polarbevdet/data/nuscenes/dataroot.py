@@ -49,7 +49,10 @@ def check_dataroot(dataroot: str | os.PathLike) -> Path:
 
 
 def resolve_dataroot(dataroot: str | os.PathLike | None, version: str | None) -> tuple[Path, str]:
-    """(dataroot, version) of a command: the default dataroot and its only version folder when not given."""
+    """(dataroot, version) of a command: the default dataroot and its only version folder when not given. An empty
+    or blank `--dataroot` is an error (it would otherwise mean the current folder)."""
+    if dataroot is not None and not str(dataroot).strip():
+        raise UserError("--dataroot: expected a folder path, got an empty string")
     root = check_dataroot(dataroot if dataroot is not None else default_dataroot())
     return root, (version if version is not None else detect_version(root))
 

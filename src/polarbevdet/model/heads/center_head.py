@@ -157,8 +157,11 @@ class CenterHead(nn.Module):
         return self.build_targets(gt_boxes, gt_labels).heatmap.eq(1).sum().float()
 
     def loss(self, preds: dict[str, Tensor], gt_boxes: list[Tensor], gt_labels: list[Tensor], *,
-             heatmap_normalizer: Tensor | float | None = None) -> dict[str, Tensor]:
-        """Weighted loss terms: loss_heatmap and loss_{reg,height,dim,rot,vel}.
+             heatmap_normalizer: Tensor | float | None = None,
+             velocity_weight: float | None = None) -> dict[str, Tensor]:
+        """Weighted loss terms: loss_heatmap and loss_{reg,height,dim,rot,vel}. `velocity_weight`: this step's
+        weight of the velocity term (the training engine passes the phase's: × 0.2 in the single-frame phase);
+        default the head's own `velocity_weight`.
 
         `heatmap_normalizer`: the focal loss divisor before clamping at 1; default this batch's number of
         peaks. The training engine passes the mean over processes and accumulation steps (the authors'
@@ -179,7 +182,8 @@ class CenterHead(nn.Module):
         num = float(t.batch.numel()) + 1e-4
         start = 0
         for name, ch in REG_GROUPS:
-            w = self.reg_weight * (self.velocity_weight if name == "vel" else 1.0)
+            vel_w = self.velocity_weight if velocity_weight is None else velocity_weight
+            w = self.reg_weight * (vel_w if name == "vel" else 1.0)
             out[f"loss_{name}"] = w * diff[:, start:start + ch].sum() / num
             start += ch
         return out

@@ -27,4 +27,6 @@ def build_temporal_fusion(cfg, *, grid: BEVGrid, in_channels: int, circular_azim
         return None
     return TemporalFusion(grid=grid, in_channels=in_channels, history_frames=cfg.history_frames,
                           frame_channels=cfg.frame_channels, fused_channels=cfg.fused_channels,
-                          circular_azimuth=circular_azimuth, time_scale=cfg.time_scale, align_mode=cfg.align_mode)
+                          circular_azimuth=circular_azimuth, time_scale=cfg.time_scale, align_mode=cfg.align_mode,
+                          sample_positions=cfg.sample_positions, outer_padding=cfg.outer_padding,
+                          time_channel=cfg.time_channel)

@@ -21,9 +21,15 @@ the equations as implemented: docs/temporal.md.
    Rows are always clamped to the first/last row (the half cell between the last centre and r_max is inside
    the grid). The result is zero where `inside` is false, i.e. only past r_max (or outside the square).
 
+The authors' grid (`positions="edge"`, `padding="zeros"`, facts §4 `gen_grid` / `shift_feature`): the current
+cell (i, j) is taken at its lower edge θ = −π + iΔθ, r = r_min + jΔr (Cartesian x_min + iΔx, y_min + jΔy) and the
+previous map is read with integers at those same positions, u = (θ' + π)/Δθ, v = (r' − r_min)/Δr; "zeros" pads
+with zeros beyond the outermost positions (grid_sample's padding): rows, the Cartesian columns, and the polar
+columns unless they wrap; nothing is cut at r_max (the zero row does it). Either switch works alone.
+
 The fast path pads the map by one column each side (circular, zeros or replicated) and one row each side
-(replicated), then calls `F.grid_sample(align_corners=True)`; every sample then lies inside the padded map,
-so grid_sample's own padding never acts. `bilinear_sample_reference` is the obviously-correct gather of the
+(replicated, or zeros), then calls `F.grid_sample(align_corners=True)`; every sample then lies inside the padded
+map, so grid_sample's own padding never acts. `bilinear_sample_reference` is the obviously-correct gather of the
 four neighbours with explicit index rules; the two agree (values and gradients w.r.t. the map, tests).
 
 Precision (`model.precision.POLICY`): positions are float64 and sampling runs in float32 with autocast off,
@@ -45,6 +51,12 @@ from polarbevdet.model.precision import float32_region, to_float32
 
 ColumnMode = Literal["wrap", "zeros", "clamp"]
 COLUMN_MODES: tuple[str, ...] = ("wrap", "zeros", "clamp")
+RowMode = Literal["clamp", "zeros"]
+ROW_MODES: tuple[str, ...] = ("clamp", "zeros")
+Positions = Literal["centre", "edge"]
+POSITIONS: tuple[str, ...] = ("centre", "edge")
+Padding = Literal["inside", "zeros"]
+PADDINGS: tuple[str, ...] = ("inside", "zeros")
 
 
 def relative_motion(global_T_bev_prev: torch.Tensor, global_T_bev_cur: torch.Tensor) -> torch.Tensor:
@@ -65,17 +77,39 @@ def transform_xy(prev_T_cur: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
     return xy.to(torch.float64) @ lin.transpose(-1, -2) + t.unsqueeze(-2)  # ..., P, 2
 
 
-def sample_coords(grid: BEVGrid, prev_T_cur: torch.Tensor, *,
-                  to_polar=cartesian_to_polar) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """For every current cell centre, its fractional (u = column, v = row) in the previous map and `inside`.
+def cell_edges(grid: BEVGrid, device=None) -> torch.Tensor:
+    """(rows, cols, 2) float64 xy of every cell's lower edge (the authors' `gen_grid` positions): polar
+    (−π + iΔθ, r_min + jΔr) as xy, Cartesian (x_min + iΔx, y_min + jΔy)."""
+    if isinstance(grid, PolarGrid):
+        theta = -math.pi + torch.arange(grid.n_azimuth, dtype=torch.float64, device=device) * grid.azimuth_step
+        r = grid.r_min + torch.arange(grid.n_radius, dtype=torch.float64, device=device) * grid.radius_step
+        rr, tt = torch.meshgrid(r, theta, indexing="ij")  # N_r, N_θ
+        return torch.stack([rr * torch.cos(tt), rr * torch.sin(tt)], dim=-1)
+    if isinstance(grid, CartesianGrid):
+        x = grid.x_min + torch.arange(grid.n_x, dtype=torch.float64, device=device) * grid.x_step
+        y = grid.y_min + torch.arange(grid.n_y, dtype=torch.float64, device=device) * grid.y_step
+        yy, xx = torch.meshgrid(y, x, indexing="ij")  # N_y, N_x
+        return torch.stack([xx, yy], dim=-1)
+    raise TypeError(f"grid must be a PolarGrid or CartesianGrid, got {type(grid).__name__}")
 
-    prev_T_cur (B, 4, 4) -> u, v (B, rows, cols) float64 (integer = a cell centre), inside (B, rows, cols) bool.
+
+def sample_coords(grid: BEVGrid, prev_T_cur: torch.Tensor, *, to_polar=cartesian_to_polar,
+                  positions: Positions = "centre") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """For every current cell position, its fractional (u = column, v = row) in the previous map and `inside`.
+
+    prev_T_cur (B, 4, 4) -> u, v (B, rows, cols) float64, inside (B, rows, cols) bool. `positions`: "centre"
+    (integer u, v = a cell centre) or "edge" (the authors': integer = a cell's lower edge, in both maps).
     `to_polar`: xy -> (θ, r) in float64 (the ONNX export passes `deploy.graph_ops.to_polar`).
     """
+    if positions not in POSITIONS:
+        raise ValueError(f"positions '{positions}': expected one of {', '.join(POSITIONS)}")
     b = prev_T_cur.shape[0]
     rows, cols = grid.shape
-    centres = cell_centres(grid, torch.float64, prev_T_cur.device).reshape(1, rows * cols, 2)  # 1, R·C, 2
-    xy = transform_xy(prev_T_cur, centres)  # B, R·C, 2  in the previous BEV frame
+    if positions == "centre":
+        points = cell_centres(grid, torch.float64, prev_T_cur.device)  # rows, cols, 2
+    else:
+        points = cell_edges(grid, prev_T_cur.device)  # rows, cols, 2
+    xy = transform_xy(prev_T_cur, points.reshape(1, rows * cols, 2))  # B, R·C, 2  in the previous BEV frame
     if isinstance(grid, PolarGrid):
         theta, r = to_polar(xy)  # B, R·C each; θ ∈ [-π, π)
         bin_u = (theta + math.pi) / grid.azimuth_step  # ∈ [0, N_θ]
@@ -88,14 +122,23 @@ def sample_coords(grid: BEVGrid, prev_T_cur: torch.Tensor, *,
     else:
         raise TypeError(f"grid must be a PolarGrid or CartesianGrid, got {type(grid).__name__}")
     shape = (b, rows, cols)
-    return (bin_u - 0.5).reshape(shape), (bin_v - 0.5).reshape(shape), inside.reshape(shape)
+    shift = 0.5 if positions == "centre" else 0.0
+    return (bin_u - shift).reshape(shape), (bin_v - shift).reshape(shape), inside.reshape(shape)
 
 
-def column_mode(grid: BEVGrid, circular_azimuth: bool) -> ColumnMode:
-    """How columns are read beyond the outer column centres: "wrap" / "zeros" (polar), "clamp" (Cartesian)."""
+def column_mode(grid: BEVGrid, circular_azimuth: bool, padding: Padding = "inside") -> ColumnMode:
+    """How columns are read beyond the outer column positions: "wrap" / "zeros" (polar), "clamp" (Cartesian; "zeros"
+    with the authors' zero padding)."""
     if isinstance(grid, PolarGrid):
         return "wrap" if circular_azimuth else "zeros"
-    return "clamp"
+    return "zeros" if padding == "zeros" else "clamp"
+
+
+def row_mode(padding: Padding) -> RowMode:
+    """How rows are read beyond the first / last row position: "clamp" (ours) or "zeros" (the authors')."""
+    if padding not in PADDINGS:
+        raise ValueError(f"padding '{padding}': expected one of {', '.join(PADDINGS)}")
+    return "zeros" if padding == "zeros" else "clamp"
 
 
 def _pad_columns(maps: torch.Tensor, columns: ColumnMode) -> torch.Tensor:
@@ -106,16 +149,26 @@ def _pad_columns(maps: torch.Tensor, columns: ColumnMode) -> torch.Tensor:
     return pad_bev(maps, 0, 1, circular_azimuth=columns == "wrap")
 
 
+def _pad_rows(maps: torch.Tensor, rows: RowMode) -> torch.Tensor:
+    if rows not in ROW_MODES:
+        raise ValueError(f"rows '{rows}': expected one of {', '.join(ROW_MODES)}")
+    if rows == "zeros":
+        return pad_bev(maps, 1, 0, circular_azimuth=False)
+    return torch.cat([maps[..., :1, :], maps, maps[..., -1:, :]], dim=-2)
+
+
 def bilinear_sample(
-    maps: torch.Tensor, u: torch.Tensor, v: torch.Tensor, inside: torch.Tensor, *, columns: ColumnMode
+    maps: torch.Tensor, u: torch.Tensor, v: torch.Tensor, inside: torch.Tensor, *, columns: ColumnMode,
+    rows: RowMode = "clamp",
 ) -> torch.Tensor:
     """maps (B, C, rows, cols) sampled at (u, v) (B, R, S) -> (B, C, R, S); see the module docstring. Float32 at
     least (half-precision maps are promoted, autocast is off): the positions are never rounded to the map's dtype."""
     maps = to_float32(maps)
+    row_pad = rows
     rows, cols = maps.shape[-2:]
     with float32_region(maps.device):
         padded = _pad_columns(maps, columns)  # B, C, rows, cols + 2
-        padded = torch.cat([padded[..., :1, :], padded, padded[..., -1:, :]], dim=-2)  # B, C, rows + 2, cols + 2
+        padded = _pad_rows(padded, row_pad)  # B, C, rows + 2, cols + 2
         # padded index = index + 1; align_corners=True maps -1 / +1 to the first / last padded centre
         gx = (u + 1.0) * (2.0 / (cols + 1)) - 1.0  # B, R, S  (float64 positions)
         gy = (v + 1.0) * (2.0 / (rows + 1)) - 1.0  # B, R, S
@@ -126,11 +179,15 @@ def bilinear_sample(
 
 
 def bilinear_sample_reference(
-    maps: torch.Tensor, u: torch.Tensor, v: torch.Tensor, inside: torch.Tensor, *, columns: ColumnMode
+    maps: torch.Tensor, u: torch.Tensor, v: torch.Tensor, inside: torch.Tensor, *, columns: ColumnMode,
+    rows: RowMode = "clamp",
 ) -> torch.Tensor:
-    """The slow, explicit twin of `bilinear_sample`: weighted sum of the four neighbouring cell centres."""
+    """The slow, explicit twin of `bilinear_sample`: weighted sum of the four neighbouring cell positions."""
     if columns not in COLUMN_MODES:
         raise ValueError(f"columns '{columns}': expected one of {', '.join(COLUMN_MODES)}")
+    if rows not in ROW_MODES:
+        raise ValueError(f"rows '{rows}': expected one of {', '.join(ROW_MODES)}")
+    row_pad = rows
     maps = to_float32(maps)
     b, c, rows, cols = maps.shape
     u0, v0 = torch.floor(u), torch.floor(v)  # B, R, S
@@ -138,15 +195,17 @@ def bilinear_sample_reference(
     batch = torch.arange(b, device=maps.device).view(b, 1, 1)  # B, 1, 1
     out = torch.zeros((b, c) + u.shape[1:], dtype=maps.dtype, device=maps.device)  # B, C, R, S
     for dv, wv in ((0, 1.0 - fv), (1, fv)):
-        row = (v0 + dv).clamp(0, rows - 1).long()  # rows clamp: nearest first/last row
+        row = (v0 + dv).long()
+        row_present = (row >= 0) & (row < rows) if row_pad == "zeros" else torch.ones_like(inside)
+        row = row.clamp(0, rows - 1)  # "clamp": the nearest first/last row; "zeros": masked by row_present
         for du, wu in ((0, 1.0 - fu), (1, fu)):
             col = (u0 + du).long()
-            present = torch.ones_like(inside)
+            present = row_present.clone()
             if columns == "wrap":
                 col = torch.remainder(col, cols)  # the seam: column N wraps to 0, column -1 to N - 1
             else:
                 if columns == "zeros":
-                    present = (col >= 0) & (col < cols)  # beyond the outer column centres: zero
+                    present &= (col >= 0) & (col < cols)  # beyond the outer column positions: zero
                 col = col.clamp(0, cols - 1)
             val = maps[batch, :, row, col]  # B, R, S, C
             weight = (wu * wv * present.to(maps.dtype)).unsqueeze(-1)  # B, R, S, 1
@@ -161,20 +220,28 @@ def align_bev(
     *,
     circular_azimuth: bool,
     reference: bool = False,
+    positions: Positions = "centre",
+    padding: Padding = "inside",
+    to_polar=cartesian_to_polar,
 ) -> torch.Tensor:
     """Warp previous BEV maps into the current BEV frame.
 
     history (B, C, rows, cols) laid in the previous frames; prev_T_cur (B, 4, 4) float64 (`relative_motion`);
     returns (B, C, rows, cols) in the current frame. `circular_azimuth` wraps the ±π seam of polar maps
-    (ignored for Cartesian maps); `reference=True` uses the slow gather instead of grid_sample.
+    (ignored for Cartesian maps); `reference=True` uses the slow gather instead of grid_sample; `positions` /
+    `padding`: ours ("centre", "inside") or the authors' ("edge", "zeros"), see the module docstring.
     """
     if tuple(history.shape[-2:]) != tuple(grid.shape):
         raise ValueError(f"history map {tuple(history.shape[-2:])} does not match the grid {grid.shape}")
     if prev_T_cur.shape != (history.shape[0], 4, 4):
         raise ValueError(f"prev_T_cur {tuple(prev_T_cur.shape)}: expected ({history.shape[0]}, 4, 4)")
-    u, v, inside = sample_coords(grid, prev_T_cur.to(history.device))  # B, rows, cols each
+    rows = row_mode(padding)
+    u, v, inside = sample_coords(grid, prev_T_cur.to(history.device), to_polar=to_polar,
+                                 positions=positions)  # B, rows, cols each
+    if padding == "zeros":  # no cut at r_max: the zero padding blends the outermost row out, as grid_sample does
+        inside = torch.ones_like(inside)
     sample = bilinear_sample_reference if reference else bilinear_sample
-    return sample(history, u, v, inside, columns=column_mode(grid, circular_azimuth))
+    return sample(history, u, v, inside, columns=column_mode(grid, circular_azimuth, padding), rows=rows)
 
 
 def align_polar(history: torch.Tensor, prev_T_cur: torch.Tensor, grid: PolarGrid, *, circular_azimuth: bool = True,
