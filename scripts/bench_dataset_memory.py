@@ -31,7 +31,7 @@ def status(key):
 from polarbevdet.data.infofiles.infos import load_infos
 from polarbevdet.data.loading.dataset import DetectionDataset
 from polarbevdet.data.loading.sequence_sampler import SequenceBatchSampler
-from polarbevdet.model.config import get_preset
+from polarbevdet.model.presets import get_preset
 cfg = get_preset("tiny-temporal-polar")
 mode, infos, root = sys.argv[1], sys.argv[2], sys.argv[3]
 Path("/proc/self/clear_refs").write_text("5")  # reset the high-water mark

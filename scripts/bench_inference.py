@@ -72,7 +72,8 @@ def _cpu_name() -> str:
 
 def build(config: str):
     """'preset[@HxW]' -> (model in eval mode, its ModelConfig)."""
-    from polarbevdet.model.config import apply_overrides, get_preset
+    from polarbevdet.model.config import apply_overrides
+    from polarbevdet.model.presets import get_preset
     from polarbevdet.model.detector import build_model
 
     preset, _, size = config.partition("@")

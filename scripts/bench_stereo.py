@@ -24,7 +24,8 @@ from polarbevdet.data.loading.dataset import DetectionDataset, SampleKey, collat
 from polarbevdet.data.nuscenes.dataroot import default_dataroot, detect_version
 from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.data.loading.sequence_sampler import find_sequences
-from polarbevdet.model.config import apply_overrides, get_preset
+from polarbevdet.model.config import apply_overrides
+from polarbevdet.model.presets import get_preset
 from polarbevdet.model.detector import build_model
 from polarbevdet.model.frustum import reference_rig_geometry
 from polarbevdet.model.stereo_cost import cost_volume, cost_volume_reference, stereo_projection

@@ -23,7 +23,7 @@ from polarbevdet.data.nuscenes.dataroot import default_dataroot, detect_version
 from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.data.loading.sequence_sampler import find_sequences
 from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
-from polarbevdet.model.config import get_preset
+from polarbevdet.model.presets import get_preset
 from polarbevdet.model.detector import build_model
 from polarbevdet.model.temporal.align import align_bev, relative_motion
 

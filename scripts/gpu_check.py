@@ -71,7 +71,8 @@ def _model_and_batch(preset: str, batch: int, infos: Path, device: torch.device,
     from polarbevdet.data.nuscenes.dataroot import default_dataroot
     from polarbevdet.data.loading.dataset import DetectionDataset, SampleKey, collate
     from polarbevdet.data.infofiles.infos import load_infos
-    from polarbevdet.model.config import apply_overrides, get_preset
+    from polarbevdet.model.config import apply_overrides
+    from polarbevdet.model.presets import get_preset
     from polarbevdet.model.detector import build_model
 
     cfg = apply_overrides(get_preset(preset), [] if quick else ["image_encoder.pretrained=none"])
@@ -183,7 +184,8 @@ def learning(preset: str, infos: Path, device: torch.device, *, steps: int, quic
     from polarbevdet.data.nuscenes.dataroot import default_dataroot
     from polarbevdet.engine.config import apply_train_overrides, default_recipe, get_recipe
     from polarbevdet.engine.loop import TrainRequest, run_training
-    from polarbevdet.model.config import apply_overrides, get_preset
+    from polarbevdet.model.config import apply_overrides
+    from polarbevdet.model.presets import get_preset
 
     cfg = apply_overrides(get_preset(preset), [] if quick else ["image_encoder.pretrained=none"])
     train = apply_train_overrides(get_recipe(default_recipe(preset)),

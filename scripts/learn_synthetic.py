@@ -197,7 +197,8 @@ from polarbevdet.data.loading.dataset import DetectionDataset, collate
 from polarbevdet.data.infofiles.infos import load_infos
 from polarbevdet.engine.config import default_recipe, get_recipe
 from polarbevdet.engine.resources import resolve_workers_threads
-from polarbevdet.model.config import apply_overrides, get_preset
+from polarbevdet.model.config import apply_overrides
+from polarbevdet.model.presets import get_preset
 from polarbevdet.model.detector import build_model
 mode = "{{mode}}"
 cfg = apply_overrides(get_preset({preset!r}), {overrides!r})

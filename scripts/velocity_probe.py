@@ -39,7 +39,8 @@ from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.data.loading.sequence_sampler import SequenceBatchSampler, training_batches
 from polarbevdet.engine.config import get_recipe
 from polarbevdet.errors import UserError
-from polarbevdet.model.config import apply_overrides, get_preset
+from polarbevdet.model.config import apply_overrides
+from polarbevdet.model.presets import get_preset
 from polarbevdet.model.detector import build_model
 from polarbevdet.utils.atomic import write_json_atomic
 

@@ -39,7 +39,7 @@ def check_demo_preset(preset: str, model_cfg) -> None:
     """The demo trains from scratch for minutes: a ResNet preset (the paper's, ~200 s per step on a CPU, and
     without ImageNet weights) would not get past its timing run; those train with `polarbev train`."""
     if model_cfg.image_encoder.arch != "tiny":
-        from polarbevdet.model.config import PRESETS
+        from polarbevdet.model.presets import PRESETS
 
         tiny = ", ".join(name for name in PRESETS if name.startswith("tiny"))
         raise UserError(f"--preset {preset}: the demo trains a tiny preset from scratch in minutes ({tiny}); "
@@ -67,7 +67,7 @@ def run_demo(*, out: str | os.PathLike, preset: str = "tiny-polar", minutes: flo
     from polarbevdet.engine.periodic_eval import EvalSpec
     from polarbevdet.eval.report import write_report
     from polarbevdet.inference.evaluate_checkpoint import evaluate_checkpoint
-    from polarbevdet.model.config import get_preset
+    from polarbevdet.model.presets import get_preset
     from polarbevdet.synthetic import SyntheticConfig, make_synthetic
     from polarbevdet.utils.outdir import OutputFolder
 

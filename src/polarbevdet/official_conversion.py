@@ -63,7 +63,8 @@ def check_output_file(out: str | os.PathLike, *, inputs: Sequence[str | os.PathL
 
 
 def _config(preset: str, overrides: Sequence[str]):
-    from polarbevdet.model.config import apply_overrides, get_preset
+    from polarbevdet.model.config import apply_overrides
+    from polarbevdet.model.presets import get_preset
 
     cfg = apply_overrides(get_preset(preset), list(overrides))
     return dataclasses.replace(cfg, image_encoder=dataclasses.replace(cfg.image_encoder, pretrained=None))

@@ -17,7 +17,7 @@ from polarbevdet.analysis.grid_density import cell_areas_in_annulus, cells_in_an
 from polarbevdet.analysis.grid_specs import grid_spec, parse_grid_spec, preset_grid, select_grids
 from polarbevdet.errors import UserError
 from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
-from polarbevdet.model.config import get_preset
+from polarbevdet.model.presets import get_preset
 
 POLAR, CART = PolarGrid(), CartesianGrid()  # the paper's 256 x 64 over 0-51.2 m and 128 x 128 over ±51.2 m
 

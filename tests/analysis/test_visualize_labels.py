@@ -20,7 +20,7 @@ from polarbevdet.analysis.scene_view import load_views, select_records
 from polarbevdet.data.classes import DETECTION_CLASSES
 from polarbevdet.errors import UserError
 from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
-from polarbevdet.model.config import get_preset
+from polarbevdet.model.presets import get_preset
 from polarbevdet_cli.main import main
 
 SCENE = "synth-0000"

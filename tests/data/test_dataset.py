@@ -15,7 +15,8 @@ from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.data.loading.sensor_io import read_image_rgb, read_lidar_points
 from polarbevdet.errors import UserError
 from polarbevdet.geometry.transforms import transform_points
-from polarbevdet.model.config import apply_overrides, get_preset
+from polarbevdet.model.config import apply_overrides
+from polarbevdet.model.presets import get_preset
 
 
 @pytest.fixture(scope="module")

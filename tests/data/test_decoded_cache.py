@@ -12,7 +12,8 @@ from polarbevdet.data.loading.decoded_cache import DecodedCache
 from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.engine.resources import resolve_workers_threads
 from polarbevdet.errors import UserError
-from polarbevdet.model.config import apply_overrides, get_preset
+from polarbevdet.model.config import apply_overrides
+from polarbevdet.model.presets import get_preset
 
 
 @pytest.fixture(scope="module")

@@ -48,7 +48,8 @@ def noisy_checkpoint(*, preset: str, work: Path, sets: tuple[str, ...] = (), see
                      gain: float | None = None) -> Path:
     """A checkpoint file of `preset` (with `sets` overrides, `image_encoder.pretrained=none`) and noisy weights."""
     from polarbevdet.checkpoint import save_checkpoint
-    from polarbevdet.model.config import apply_overrides, config_to_json, get_preset
+    from polarbevdet.model.config import apply_overrides, config_to_json
+    from polarbevdet.model.presets import get_preset
     from polarbevdet.model.detector import build_model
 
     key = (preset, tuple(sets), seed, str(work), gain)

@@ -26,7 +26,8 @@ SMALL_OFFICIAL = (
 
 
 def small_official_cfg(*extra: str, base: str = "paper-r50-polar-official"):
-    from polarbevdet.model.config import apply_overrides, get_preset
+    from polarbevdet.model.config import apply_overrides
+    from polarbevdet.model.presets import get_preset
 
     return apply_overrides(get_preset(base), [*SMALL_OFFICIAL, *extra])
 

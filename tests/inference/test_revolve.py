@@ -32,7 +32,8 @@ from polarbevdet.inference.revolve import (
     slot_yaw_differences,
     turn_about,
 )
-from polarbevdet.model.config import apply_overrides, get_preset
+from polarbevdet.model.config import apply_overrides
+from polarbevdet.model.presets import get_preset
 from polarbevdet.model.frustum import DepthBins, frustum_to_bev, make_frustum
 from polarbevdet.model.heads.decode import Detections
 

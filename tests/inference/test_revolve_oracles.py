@@ -26,7 +26,8 @@ from polarbevdet.data.infofiles.infos import load_infos
 from polarbevdet.eval.evaluate import evaluate_results
 from polarbevdet.inference.predict import predict_to_results
 from polarbevdet.inference.revolve import revolve_angle, rig_centers, rotate_detections
-from polarbevdet.model.config import apply_overrides, get_preset
+from polarbevdet.model.config import apply_overrides
+from polarbevdet.model.presets import get_preset
 from polarbevdet.model.frustum import bev_to_pixels, frustum_to_bev
 from polarbevdet.model.heads.decode import Detections
 

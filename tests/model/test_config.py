@@ -8,15 +8,8 @@ import pytest
 
 from polarbevdet.errors import UserError
 from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
-from polarbevdet.model.config import (
-    PRESETS,
-    apply_overrides,
-    config_from_dict,
-    config_from_json,
-    config_to_dict,
-    config_to_json,
-    get_preset,
-)
+from polarbevdet.model.config import apply_overrides, config_from_dict, config_from_json, config_to_dict, config_to_json
+from polarbevdet.model.presets import PRESETS, get_preset
 
 
 def test_paper_preset_numbers():

@@ -13,7 +13,8 @@ import torch
 from polarbevdet.data.loading.batch import CameraGeometry
 from polarbevdet.data.loading.dataset import DetectionDataset, collate
 from polarbevdet.data.nuscenes.samples import load_samples
-from polarbevdet.model.config import PRESETS, apply_overrides, get_preset
+from polarbevdet.model.config import apply_overrides
+from polarbevdet.model.presets import PRESETS, get_preset
 from polarbevdet.model.detector import BEVDetector, DetectorOutput, build_model
 
 from conftest import DATA_SAMPLES  # noqa: E402

@@ -19,7 +19,8 @@ from torch import nn
 from official_cases import SMALL_OFFICIAL, real_frames, run_frames, small_official_cfg, their_fixed_tensors, their_state
 from noisy_checkpoints import perturb
 from polarbevdet.errors import UserError
-from polarbevdet.model.config import apply_overrides, get_preset
+from polarbevdet.model.config import apply_overrides
+from polarbevdet.model.presets import get_preset
 from polarbevdet.model.detector import build_model
 from polarbevdet.model.official_checkpoint import (
     FIXED_TENSORS,

@@ -13,14 +13,8 @@ import pytest
 import torch
 
 from polarbevdet.errors import UserError
-from polarbevdet.model.config import (
-    PRESETS,
-    apply_overrides,
-    config_from_dict,
-    config_to_dict,
-    get_preset,
-    validate_config,
-)
+from polarbevdet.model.config import apply_overrides, config_from_dict, config_to_dict, validate_config
+from polarbevdet.model.presets import PRESETS, get_preset
 from polarbevdet.model.detector import build_model
 from polarbevdet.model.official_keys import (
     DOCUMENTED_DIFFERENCES,

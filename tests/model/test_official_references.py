@@ -21,7 +21,8 @@ from official_cases import real_frames, run_frames
 from polarbevdet.data.loading.batch import CameraGeometry
 from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
 from polarbevdet.geometry.grids_torch import flat_cell_index
-from polarbevdet.model.config import apply_overrides, get_preset
+from polarbevdet.model.config import apply_overrides
+from polarbevdet.model.presets import get_preset
 from polarbevdet.model.detector import build_model
 from polarbevdet.model.frustum import make_frustum, frustum_to_bev, reference_rig_geometry, DepthBins
 from polarbevdet.model.inputs import ModelInputs, official_post_matrix

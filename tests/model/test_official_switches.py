@@ -13,7 +13,8 @@ from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.geometry.grids import PolarGrid
 from polarbevdet.model.bev_encoder import BEVBasicBlock, BEVEncoder, BEVPreprocess
 from polarbevdet.model.circular import upsample_bev
-from polarbevdet.model.config import apply_overrides, get_preset
+from polarbevdet.model.config import apply_overrides
+from polarbevdet.model.presets import get_preset
 from polarbevdet.model.deform_conv import ModulatedDeformConv2d
 from polarbevdet.model.depth_net import DepthNet, depth_loss
 from polarbevdet.model.detector import build_model
@@ -160,7 +161,7 @@ def test_all_official_switches_together_train_two_steps(base, real_a):
     """official_switches on a tiny temporal model (DCN included): two training steps with memory on the real
     fixture (augmented), finite losses, gradients into the DCN offsets, the occlusion-filtered 2D targets."""
     from polarbevdet.data.loading.dataset import DetectionDataset, collate
-    from polarbevdet.model.config import official_switches
+    from polarbevdet.model.presets import official_switches
 
     torch.manual_seed(0)
     cfg = official_switches(get_preset(base))

@@ -142,7 +142,8 @@ def _step(model, batch, amp):
 @pytest.mark.parametrize("preset", ["tiny-polar", "tiny-temporal-polar", "tiny-temporal-stereo-polar",
                                     "polarbevdet-r50", "paper-r50-polar"])
 def test_one_bf16_training_step_is_close_to_its_fp32_step(preset, data_samples_infos, restore_torch_threads):
-    from polarbevdet.model.config import apply_overrides, get_preset
+    from polarbevdet.model.config import apply_overrides
+    from polarbevdet.model.presets import get_preset
     from polarbevdet.model.detector import build_model
 
     cfg = apply_overrides(get_preset(preset), [] if preset.startswith("tiny") else REDUCED)
@@ -162,7 +163,7 @@ def test_one_bf16_training_step_is_close_to_its_fp32_step(preset, data_samples_i
 
 def test_losses_and_decoding_ignore_autocast(data_samples_infos, restore_torch_threads):
     """The loss terms and the decoded boxes of one forward output are the same with autocast on or off."""
-    from polarbevdet.model.config import get_preset
+    from polarbevdet.model.presets import get_preset
     from polarbevdet.model.detector import build_model
 
     cfg = get_preset("tiny-polar")

@@ -267,7 +267,8 @@ def _drive(num_frames: int, slots: int = 2, seed: int = 0):
 
 
 def _tiny_model(*overrides: str):
-    from polarbevdet.model.config import apply_overrides, get_preset
+    from polarbevdet.model.config import apply_overrides
+    from polarbevdet.model.presets import get_preset
     from polarbevdet.model.detector import build_model
 
     torch.manual_seed(0)
@@ -367,7 +368,7 @@ def test_tiny_stereo_preset_trains_over_three_frames_with_a_sequence_start():
     if not (DATA_SAMPLES / "v1.0-synth").is_dir():
         pytest.skip("data_samples/ not generated yet")
     records = load_samples(DATA_SAMPLES, "v1.0-synth")
-    from polarbevdet.model.config import get_preset
+    from polarbevdet.model.presets import get_preset
 
     model = _tiny_model().train()
     cfg = get_preset("tiny-temporal-stereo-polar")
@@ -401,7 +402,8 @@ def test_tiny_stereo_preset_trains_over_three_frames_with_a_sequence_start():
 
 def test_stereo_config_presets_and_old_configs():
     from polarbevdet.errors import UserError
-    from polarbevdet.model.config import apply_overrides, config_from_dict, config_to_dict, get_preset
+    from polarbevdet.model.config import apply_overrides, config_from_dict, config_to_dict
+    from polarbevdet.model.presets import get_preset
 
     for name in ("polarbevdet-r50", "polarbevdet-r50-cartesian", "paper-r50-polar-official",
                  "paper-r50-cartesian-official", "tiny-temporal-stereo-polar", "tiny-temporal-stereo-cartesian"):
@@ -431,7 +433,7 @@ def test_stereo_config_presets_and_old_configs():
 def test_paper_size_stereo_branch():
     """polarbevdet-r50's stereo branch at 256 x 704 (features 64 x 176, 102 bins, K = 7), batch 1: the term, the
     memory, and the fast cost volume against the dense reference at that size."""
-    from polarbevdet.model.config import get_preset
+    from polarbevdet.model.presets import get_preset
     from polarbevdet.model.stereo import build_stereo
 
     cfg = get_preset("polarbevdet-r50")

@@ -44,7 +44,7 @@ def test_a_few_steps_halve_the_total_loss_and_decode(preset, data_samples, tmp_p
     from polarbevdet.data.loading.dataset import DetectionDataset, collate
     from polarbevdet.data.nuscenes.samples import load_samples
     from polarbevdet.eval.results import parse_results_json
-    from polarbevdet.model.config import get_preset
+    from polarbevdet.model.presets import get_preset
     from polarbevdet.model.detector import build_model
     from polarbevdet.inference.results import batch_to_nuscenes, write_results
 

@@ -88,8 +88,8 @@ def parse_grid_spec(text: str) -> NamedGrid:
 
 
 def preset_grid(name: str) -> NamedGrid:
-    """The grid of model preset `name` (`polarbevdet.model.config.get_preset(name).grid`)."""
-    from polarbevdet.model.config import get_preset
+    """The grid of model preset `name` (`polarbevdet.model.presets.get_preset(name).grid`)."""
+    from polarbevdet.model.presets import get_preset
 
     try:
         cfg = get_preset(name)

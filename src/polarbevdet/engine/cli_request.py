@@ -28,7 +28,8 @@ def build_train_request(*, preset: str | None, overrides: Sequence[str], recipe:
                         init_from: Path | None = None, eval_options: dict | None = None) -> TrainRequest:
     from polarbevdet.data.nuscenes.dataroot import default_dataroot
     from polarbevdet.utils.device import resolve_device
-    from polarbevdet.model.config import apply_overrides, get_preset
+    from polarbevdet.model.config import apply_overrides
+    from polarbevdet.model.presets import get_preset
 
     run = RunDir(run_dir)  # a file / under a file / unwritable: error before anything else
     if not resume:

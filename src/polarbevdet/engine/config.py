@@ -1,6 +1,6 @@
 """Training configuration: typed dataclasses, named recipes, `train.key=value` overrides.
 
-A run is (model config, train config). The model config comes from `polarbevdet.model.config` presets;
+A run is (model config, train config). The model config comes from `polarbevdet.model.presets`;
 the train config from a recipe here. `split_overrides` routes `--set` items: keys starting with `train.`
 go to the `TrainConfig`, all others to the model config.
 

@@ -17,7 +17,8 @@ from official_2d_targets import annotation_corners_global, camera_transforms, of
 from polarbevdet.data.loading.augment import image_aug_matrix, sample_image_aug
 from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.data.nuscenes.tables import NuScenesTables
-from polarbevdet.model.config import AugmentConfig, get_preset
+from polarbevdet.model.config import AugmentConfig
+from polarbevdet.model.presets import get_preset
 from polarbevdet.model.heads.targets2d import project_boxes
 
 OUT = (256, 704)

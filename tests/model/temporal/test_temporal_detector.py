@@ -10,7 +10,7 @@ import torch
 from polarbevdet.data.loading.dataset import DetectionDataset, SampleKey, collate
 from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.data.loading.sequence_sampler import find_sequences
-from polarbevdet.model.config import get_preset
+from polarbevdet.model.presets import get_preset
 from polarbevdet.model.detector import build_model
 from polarbevdet.model.temporal import TemporalMemory
 
