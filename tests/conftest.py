@@ -80,3 +80,20 @@ def data_samples_infos(tmp_path_factory) -> Path:
 # initialised model's many low-score boxes, which the inference and analysis tests need to compare outputs.
 FAST_TRAIN_SET = ["data.image_size=64,160", "train.log_every=1", "train.checkpoint_every=2", "train.workers=0",
                   "train.threads=1", "aux2d.mid_channels=16", "train.optim.warmup_max_fraction=1"]
+
+
+@pytest.fixture(scope="session")
+def tiny_polar_run(data_samples_infos, tmp_path_factory) -> Path:
+    """A 4-step tiny-polar run on data_samples (checkpoints at steps 2 and 4), made once per session; read-only
+    (copy it before changing anything in it)."""
+    import torch
+
+    from polarbevdet_cli.main import main
+
+    n = torch.get_num_threads()
+    run = tmp_path_factory.mktemp("tiny_polar_run") / "run"
+    sets = [a for item in FAST_TRAIN_SET for a in ("--set", item)]
+    assert main(["train", "--preset", "tiny-polar", "--infos", str(data_samples_infos), "--dataroot",
+                 str(DATA_SAMPLES), "--run-dir", str(run), "--max-steps", "4", "--batch-size", "2", *sets]) == 0
+    torch.set_num_threads(n)
+    return run

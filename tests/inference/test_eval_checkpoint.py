@@ -5,22 +5,11 @@ from __future__ import annotations
 import json
 
 import pytest
-import torch
-
-from conftest import DATA_SAMPLES, FAST_TRAIN_SET
 
 
 @pytest.fixture(scope="module")
-def trained_run(data_samples_infos, tmp_path_factory):
-    from polarbevdet_cli.main import main
-
-    n = torch.get_num_threads()
-    run = tmp_path_factory.mktemp("ckpt") / "run"
-    sets = [a for item in FAST_TRAIN_SET for a in ("--set", item)]
-    assert main(["train", "--preset", "tiny-polar", "--infos", str(data_samples_infos), "--dataroot",
-                 str(DATA_SAMPLES), "--run-dir", str(run), "--max-steps", "4", "--batch-size", "2", *sets]) == 0
-    torch.set_num_threads(n)
-    return run
+def trained_run(tiny_polar_run):
+    return tiny_polar_run
 
 
 def _eval(capsys, *args):
