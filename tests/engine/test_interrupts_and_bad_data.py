@@ -4,6 +4,7 @@ with data workers and in `eval --checkpoint` too; the demo refuses a paper prese
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -85,7 +86,11 @@ def test_sigterm_in_the_demo_removes_its_staging_folder(tmp_path):
     """Row 6: SIGTERM while the demo trains (inside its output folder's staging copy) leaves nothing behind."""
     out = tmp_path / "demo"
     env = dict(os.environ, POLARBEV_PROGRESS="0")
-    proc = subprocess.Popen([sys.executable, "-m", "polarbevdet_cli.main", "demo", "--out", str(out), "--minutes", "2"],
+    # the demo's own CLI entry, with a small generated world (DEMO_WORLD's 480 frames take a minute before training)
+    script = ("import sys, polarbevdet.demo as d; d.DEMO_WORLD.update(scenes=2, samples_per_scene=3, "
+              "resolution=(400, 225), lidar_azimuth_steps=100); from polarbevdet_cli.main import main; "
+              "sys.exit(main(sys.argv[1:]))")
+    proc = subprocess.Popen([sys.executable, "-c", script, "demo", "--out", str(out), "--minutes", "2"],
                             env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 180
     while not list(tmp_path.glob(".demo.*.tmp/*/checkpoints")) and time.time() < deadline:  # training started
@@ -187,3 +192,26 @@ def test_the_default_batch_on_the_one_frame_real_fixture_is_one_line(real_a, tmp
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "--batch-size 4" in err[0] and "--batch-size 1 or less" in err[0], err
     assert not (tmp_path / "run").exists()
+
+
+def test_without_depth_supervision_no_lidar_file_is_read(data_samples_infos, tmp_path, capsys):
+    """depth.loss_weight=0 trains without the LiDAR files (a custom dataroot may have none); with the default weight
+    a missing sweep is a one-line error naming it."""
+    from polarbevdet_cli.main import main
+
+    root = _linked_copy(tmp_path)
+    sweeps = sorted((root / "samples" / "LIDAR_TOP").iterdir())
+    for path in sweeps:
+        path.unlink()
+    n = torch.get_num_threads()
+    try:
+        assert main(_train(data_samples_infos, tmp_path / "nodepth", "--max-steps", "2",
+                           *_sets("depth.loss_weight=0"), root=root)) == 0, capsys.readouterr().err
+        losses = [json.loads(line) for line in (tmp_path / "nodepth" / "metrics.jsonl").read_text().splitlines()]
+        assert all("loss_depth" not in row for row in losses if "step" in row)
+        capsys.readouterr()
+        assert main(_train(data_samples_infos, tmp_path / "depth", "--max-steps", "2", *_sets(), root=root)) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert "LIDAR_TOP" in err[-1] and "not found" in err[-1], err
+    finally:
+        torch.set_num_threads(n)

@@ -101,8 +101,9 @@ def build_train_data(*, model_cfg, train_cfg: TrainConfig, infos: Path, dataroot
         raise UserError(f"{infos}: holds no samples; nothing to train on")
     if not Path(dataroot).is_dir():
         raise UserError(f"--dataroot {dataroot}: not a folder")
+    # LiDAR is read only for the depth targets: a run without depth supervision needs no LiDAR files
     dataset = DetectionDataset(records, dataroot=dataroot, cfg=model_cfg, train=True, seed=train_cfg.seed,
-                               cache_mib=train_cfg.data_cache_mib)
+                               cache_mib=train_cfg.data_cache_mib, with_depth=model_cfg.depth.loss_weight > 0)
     data = TrainData(dataset=dataset, train_cfg=train_cfg, ctx=ctx, temporal=is_temporal_config(model_cfg),
                      infos_name=Path(infos).name, records=records)
     if check:  # (train --dry-run reports a data set too small for the batch instead)
