@@ -20,7 +20,14 @@ def register(app: typer.Typer) -> None:
         objects_per_scene: Optional[str] = typer.Option(
             None, "--objects-per-scene", metavar="N", help="Objects placed per scene (default 80)."),
         resolution: Optional[str] = typer.Option(
-            None, "--resolution", metavar="WxH", help="Image size; intrinsics are scaled to it (default 800x450)."),
+            None, "--resolution", metavar="WxH",
+            help="Image size of the rig's first camera (the others scaled alike); intrinsics are scaled to it "
+                 "(default: the rig's, 800x450 for nuscenes, 480x320 for waymo5)."),
+        rig: Optional[str] = typer.Option(
+            None, "--rig", metavar="NAME",
+            help="Camera rig: nuscenes (default: the two nuScenes vehicles), waymo5 (a Waymo-like five-camera "
+                 "front/side rig), front3 (the three nuScenes front cameras), or a rig file FILE.json "
+                 "(docs/synthetic.md)."),
         tables_only: bool = typer.Option(
             False, "--tables-only", help="Write the tables only (no images / LiDAR files; analytic point counts)."),
         version: Optional[str] = typer.Option(
@@ -32,7 +39,7 @@ def register(app: typer.Typer) -> None:
         jpeg_quality: Optional[str] = typer.Option(
             None, "--jpeg-quality", metavar="N", help="JPEG quality, 1-100 (default 88)."),
     ) -> None:
-        """Generate a synthetic nuScenes dataroot that nuscenes-devkit loads (6 cameras, LIDAR_TOP, 13 tables)."""
+        """Generate a synthetic nuScenes dataroot that nuscenes-devkit loads (the rig's cameras, LIDAR_TOP, 13 tables)."""
         from rich.console import Console
 
         from polarbevdet.synthetic import SyntheticConfig, make_synthetic as run
@@ -43,10 +50,12 @@ def register(app: typer.Typer) -> None:
         config = SyntheticConfig(tables_only=tables_only).with_options({
             "seed": seed, "scenes": scenes, "samples_per_scene": samples_per_scene,
             "objects_per_scene": objects_per_scene, "workers": workers, "lidar_azimuth_steps": lidar_azimuth_steps,
-            "jpeg_quality": jpeg_quality, "resolution": resolution, "version": version})
+            "jpeg_quality": jpeg_quality, "resolution": resolution, "version": version, "rig": rig})
         summary = run(out, config, progress=True)
         console = Console(highlight=False, soft_wrap=True)
         kind = "tables only" if config.tables_only else f"{summary['images']} images + LiDAR"
+        if config.rig != "nuscenes":
+            kind += f", rig {config.rig}"
         console.print(f"wrote {summary['out_dir']} ({config.version}): {summary['scenes']} scenes, "
                       f"{summary['samples']} samples (train {summary['splits']['train']}, val {summary['splits']['val']}"
                       f" scenes), {summary['annotations']} annotations of {summary['instances']} objects, {kind}")

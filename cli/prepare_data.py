@@ -27,6 +27,11 @@ def register(app: typer.Typer) -> None:
             None, "--split-file", metavar="FILE", help="JSON object: split name -> list of scene names."),
         tables_only: bool = typer.Option(
             False, "--tables-only", help="do not require sensor files (GT, poses and calibration only)."),
+        cameras: Optional[str] = typer.Option(
+            None, "--cameras", metavar="LIST",
+            help="comma-separated camera channels of the rig, in slot order (default: every camera of table "
+                 "sensor; a nuScenes rig in the order CAM_FRONT, CAM_FRONT_RIGHT, CAM_FRONT_LEFT, CAM_BACK, "
+                 "CAM_BACK_LEFT, CAM_BACK_RIGHT)."),
         reference: bool = typer.Option(
             False, "--reference", help="read the tables through the reference path (one process, the dict tables) "
                                        "instead of the fast readers; the files are byte-identical."),
@@ -45,7 +50,8 @@ def register(app: typer.Typer) -> None:
         check_out_dir(out)  # before anything is read (prepare_data checks again, with its inputs)
         sf = input_file(split_file, option="--split-file", what="split file") if split_file is not None else None
         root, ver = resolve_dataroot(dataroot, version)
-        summary = run(root, ver, out, splits=splits, split_file=sf, tables_only=tables_only, reference=reference)
+        summary = run(root, ver, out, splits=splits, split_file=sf, tables_only=tables_only, reference=reference,
+                      cameras=cameras)
         for name, s in summary["splits"].items():
             if s["samples"] == 0:
                 print(f"warning: split {name!r} is empty: no key frame of its scenes in {root} ({ver}); "

@@ -34,10 +34,11 @@ def register(app: typer.Typer) -> None:
         split_file: Optional[str] = typer.Option(
             None, "--split-file", metavar="FILE", help='JSON {"name": \\[scene names]}: its split --split.'),
         revolve_step: int = typer.Option(1, "--revolve-step", metavar="K",
-                                         help="camera slots to turn the rig by (K x 60 degrees clockwise)."),
+                                         help="camera slots to turn the rig by (K x 360/N degrees clockwise: K x 60 "
+                                              "for nuScenes; another rig must be regular, docs/analysis.md)."),
         revolve_mode: str = typer.Option(
             "rig", "--revolve-mode", metavar="NAME",
-            help="rig: each camera keeps its lens, its pose turned by K x 60 degrees (default); slots: each image "
+            help="rig: each camera keeps its lens, its pose turned by K slots (default); slots: each image "
                  "gets the calibration of the slot it is fed at (docs/analysis.md)."),
         batch_size: int = batch_size_option(4),
         device: Optional[str] = typer.Option(None, "--device", metavar="DEVICE", help="cpu, cuda or cuda:N."),
@@ -49,8 +50,10 @@ def register(app: typer.Typer) -> None:
         from polarbevdet.analysis.revolve_test import revolve_test as run_test
         from polarbevdet.analysis.report import write_csv
         from polarbevdet.analysis.sources import SplitRun, plan_sources
+        from polarbevdet.data.infofiles.infos import load_infos
         from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
         from polarbevdet.errors import UserError
+        from polarbevdet.inference.revolve import infos_rig
         from polarbevdet.inference.revolve_options import check_revolve_options
         from polarbevdet.utils.outdir import OutputFolder
         from polarbevdet_cli.common import input_file
@@ -66,7 +69,8 @@ def register(app: typer.Typer) -> None:
         check_names(plan.checkpoints)
         folder = OutputFolder(out, command="revolve-test",  # validates --out before anything is read
                               inputs=[root, Path(infos), *plan.input_paths, *([sf] if sf is not None else [])])
-        run.check()  # the split's info file and the device
+        info_file = run.check()  # the split's info file and the device
+        infos_rig(load_infos(info_file))  # a rig the test cannot turn by one slot: one line, before any inference
         plan.load_checkpoints()  # every checkpoint and its model config, before any inference
         with folder as tmp:
             res = run_test(inputs=plan.checkpoints, run=run, out_dir=tmp, revolve_step=revolve_step,

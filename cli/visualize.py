@@ -1,4 +1,4 @@
-"""`polarbev visualize`: pictures of key frames (six cameras with projected wireframes + a BEV panel).
+"""`polarbev visualize`: pictures of key frames (the rig's cameras with projected wireframes + a BEV panel).
 
 Thin layer: options -> `polarbevdet.analysis.scene_view` (samples, GT, predictions in ego) ->
 `polarbevdet.analysis.visualize.render_views` (PNGs, GIF) -> samples.csv and a rich table. The predictions
@@ -52,7 +52,7 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(..., "--out", metavar="DIR",
                                  help="folder for the PNGs, the GIF (--scene) and samples.csv."),
     ) -> None:
-        """Draw key frames: 6 cameras with GT/prediction wireframes and a bird's-eye view."""
+        """Draw key frames: the cameras with GT/prediction wireframes and a bird's-eye view."""
         import math
 
         from polarbevdet.analysis.report import print_visualized, write_csv

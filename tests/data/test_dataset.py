@@ -151,8 +151,16 @@ def test_bad_records(real_a, records):
     cfg = get_preset("tiny-polar")
     rec = records[0]
     missing = dataclasses.replace(rec, cameras=rec.cameras[:5])
-    with pytest.raises(UserError, match="needs all of CAM_FRONT"):
-        DetectionDataset([missing], dataroot=real_a, cfg=cfg, train=False)
+    with pytest.raises(UserError, match="cameras CAM_FRONT, .*, CAM_BACK_LEFT; the detector needs all of CAM_FRONT, "
+                                        ".*, CAM_BACK_RIGHT in that order"):
+        DetectionDataset([rec, missing], dataroot=real_a, cfg=cfg, train=False)  # the first record's rig
+    swapped = dataclasses.replace(rec, cameras=rec.cameras[1:] + rec.cameras[:1])
+    with pytest.raises(UserError, match="in that order"):
+        DetectionDataset([rec, swapped], dataroot=real_a, cfg=cfg, train=False)
+    assert DetectionDataset([missing], dataroot=real_a, cfg=cfg, train=False).camera_channels == tuple(
+        c.channel for c in rec.cameras[:5])  # records alone: a five-camera rig
+    with pytest.raises(UserError, match="no camera; the detector needs images"):
+        DetectionDataset([dataclasses.replace(rec, cameras=[])], dataroot=real_a, cfg=cfg, train=False)
     wrong = dataclasses.replace(rec, cameras=[dataclasses.replace(rec.cameras[0], width=800)] + rec.cameras[1:])
     with pytest.raises(UserError, match="image is 1600x900, the tables say 800x900"):
         DetectionDataset([wrong], dataroot=real_a, cfg=cfg, train=False)[0]

@@ -197,8 +197,15 @@ def test_info_schema_errors(tmp_path):
         load_infos(write("d.npz", drop="box_token"))
     with pytest.raises(UserError, match="no __index__ member"):
         load_infos(write("i.npz", drop=INDEX_MEMBER))
-    with pytest.raises(UserError, match="class or camera list"):
+    with pytest.raises(UserError, match="class list differs"):
         load_infos(write("c.npz", {**index, "classes": ["car"]}))
+    for rig in (["CAM_FRONT", "CAM_FRONT"], "CAM_FRONT", [""], [1]):  # not a list of distinct channel names
+        with pytest.raises(UserError, match="camera_channels .* re-run prepare-data"):
+            load_infos(write("r.npz", {**index, "camera_channels": rig}))
+    with pytest.raises(UserError, match=r"array 'cam_present' has shape \(3, 6\) .* expected \(3, 5\)"):
+        load_infos(write("n.npz", {**index, "camera_channels": index["camera_channels"][:5]}))  # the rig's N
+    with pytest.raises(UserError, match="version 1: the six nuScenes cameras"):
+        load_infos(write("o.npz", {**index, "schema_version": 1, "camera_channels": ["A", "B", "C", "D", "E", "F"]}))
     (tmp_path / "t.npz").write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     with pytest.raises(UserError, match="not a readable info file"):
         load_infos(tmp_path / "t.npz")

@@ -70,7 +70,8 @@ def main() -> None:
 
     sample = nusc.sample[0]
     cams = {}
-    for ch in ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"):
+    for ch in sorted(ch for ch, tok in sample["data"].items()  # the rig's cameras (any channel names)
+                     if nusc.get("sample_data", tok)["sensor_modality"] == "camera"):
         _, boxes, k = nusc.get_sample_data(sample["data"][ch], box_vis_level=BoxVisibility.ANY)
         cams[ch] = {"intrinsic": np.asarray(k).tolist(),
                     "boxes": [{"token": b.token, "center": b.center.tolist()} for b in boxes]}

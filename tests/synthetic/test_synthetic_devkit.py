@@ -2,7 +2,8 @@
 
 Runs tests/devkit/devkit_load_synthetic.py in the devkit environment (fixture `devkit_python`) and compares:
 table sizes, the DetectionEval GT of the custom splits box by box, `box_velocity` against the true
-velocities of the world, `points_in_box` recounts against num_lidar_pts, and `get_sample_data` boxes.
+velocities of the world, `points_in_box` recounts against num_lidar_pts, and `get_sample_data` boxes of every
+camera. For the nuScenes rig and for the five-camera `waymo5` rig (other channel names, two image sizes).
 """
 
 from __future__ import annotations
@@ -25,43 +26,45 @@ from polarbevdet.geometry.transforms import make_transform
 
 ORACLE = DEVKIT_SCRIPTS / "devkit_load_synthetic.py"
 CFG = SyntheticConfig(seed=13, scenes=2, samples_per_scene=5, objects_per_scene=50, resolution=(320, 180), workers=0)
+CFGS = {"nuscenes": CFG, "waymo5": CFG.with_overrides(rig="waymo5", resolution=(240, 160))}
 
 pytestmark = pytest.mark.devkit
 
 
-@pytest.fixture(scope="module")
-def generated(tmp_path_factory, devkit_python):
+@pytest.fixture(scope="module", params=sorted(CFGS))
+def generated(request, tmp_path_factory, devkit_python):
+    cfg = CFGS[request.param]
     root = tmp_path_factory.mktemp("synth-devkit") / "root"
-    make_synthetic(root, CFG)
-    tables = {n: json.loads((root / CFG.version / f"{n}.json").read_text()) for n in TABLE_NAMES}
+    make_synthetic(root, cfg)
+    tables = {n: json.loads((root / cfg.version / f"{n}.json").read_text()) for n in TABLE_NAMES}
     results = {}
     for split in ("synth_train", "synth_val"):
         out = root.parent / f"{split}.json"
-        proc = subprocess.run([devkit_python, str(ORACLE), "--dataroot", str(root), "--version", CFG.version,
+        proc = subprocess.run([devkit_python, str(ORACLE), "--dataroot", str(root), "--version", cfg.version,
                                "--split", split, "--recount", "10", "--out", str(out)],
                               capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr[-3000:]
         results[split] = json.loads(out.read_text())
-    return root, tables, results
+    return root, tables, results, cfg
 
 
-def _truth(tables: dict) -> dict[str, tuple]:
+def _truth(tables: dict, cfg: SyntheticConfig) -> dict[str, tuple]:
     """annotation token -> (world, scene time, actor index), recomputed from the worlds."""
-    writer = TableWriter(CFG)
+    writer = TableWriter(cfg)
     out = {}
-    for s in range(CFG.scenes):
-        world = build_scene(CFG, s, geometry=False)
-        for k, tim in enumerate(scene_timing(world, CFG.samples_per_scene, CFG.seed)):
+    for s in range(cfg.scenes):
+        world = build_scene(cfg, s, geometry=False)
+        for k, tim in enumerate(scene_timing(world, cfg.samples_per_scene, cfg.seed)):
             for i in range(len(world.actors)):
                 out[writer.token("sample_annotation", s, k, i)] = (world, scene_time(world, tim.lidar_us), i)
     return out
 
 
 def test_devkit_tables_and_split_gt_equal_ours(generated):
-    root, tables, results = generated
+    root, tables, results, cfg = generated
     res = results["synth_val"]
     assert res["tables"] == {n: len(tables[n]) for n in res["tables"]}
-    splits = json.loads((root / CFG.version / "splits.json").read_text())
+    splits = json.loads((root / cfg.version / "splits.json").read_text())
     scenes = {s["token"]: s["name"] for s in tables["scene"]}
     cats = {c["token"]: c["name"] for c in tables["category"]}
     inst = {i["token"]: cats[i["category_token"]] for i in tables["instance"]}
@@ -88,8 +91,8 @@ def test_devkit_tables_and_split_gt_equal_ours(generated):
 def test_devkit_velocity_recovers_the_true_motion(generated):
     """On straight roads the devkit's finite difference equals the true velocity of constant-speed movers;
     on curves it equals the chord through the world's own positions (and the tangent to first order)."""
-    _, tables, results = generated
-    truth = _truth(tables)
+    _, tables, results, cfg = generated
+    truth = _truth(tables, cfg)
     vel = results["synth_val"]["velocity"]
     ann = {a["token"]: a for a in tables["sample_annotation"]}
     stamp = {s["token"]: s["timestamp"] for s in tables["sample"]}
@@ -119,7 +122,7 @@ def test_devkit_velocity_recovers_the_true_motion(generated):
 
 
 def test_devkit_point_recount_and_camera_boxes(generated):
-    _, tables, results = generated
+    _, tables, results, cfg = generated
     res = results["synth_val"]
     anns = {a["token"]: a for a in tables["sample_annotation"]}
     assert len(res["recount"]) > 30
@@ -130,6 +133,9 @@ def test_devkit_point_recount_and_camera_boxes(generated):
     cs = {c["token"]: c for c in tables["calibrated_sensor"]}
     ep = {e["token"]: e for e in tables["ego_pose"]}
     cams = res["cameras"]
+    from polarbevdet.synthetic.camera_rig import load_rig
+
+    assert sorted(cams["channels"]) == sorted(load_rig(cfg.rig).channels)  # every camera of the rig
     n = 0
     for ch, info in cams["channels"].items():
         rec = sd[(cams["sample"], ch)]

@@ -1,7 +1,10 @@
-"""Pictures of key frames: the six cameras with projected 3D wireframes and a bird's-eye-view panel.
+"""Pictures of key frames: the rig's cameras with projected 3D wireframes and a bird's-eye-view panel.
 
-Per sample (one PNG): top row CAM_FRONT_LEFT, CAM_FRONT, CAM_FRONT_RIGHT, bottom row CAM_BACK_LEFT,
-CAM_BACK, CAM_BACK_RIGHT (images as recorded, not mirrored), and on the right the BEV (forward up, left to
+Per sample (one PNG), the camera panels (`panel_layout`): for the nuScenes rig the top row CAM_FRONT_LEFT,
+CAM_FRONT, CAM_FRONT_RIGHT, the bottom row CAM_BACK_LEFT, CAM_BACK, CAM_BACK_RIGHT; for any other rig of N cameras
+three per row in the rig's azimuth order, left to right as seen from the vehicle (the most counter-clockwise camera
+first); images as recorded, not mirrored, each at the same display width (a shorter image keeps its aspect and
+the top of its cell). On the right the BEV (forward up, left to
 the left) with the ego, range circles every 10 m, each camera's horizontal field of view, a key of the line
 styles and optionally the lines of a BEV grid (`grid_overlay`: a `PolarGrid`, every spoke and ring, or a
 `CartesianGrid`, its cell lines; either thinned to every k-th line where cells are under 0.8 m).
@@ -26,10 +29,11 @@ import numpy as np
 
 from polarbevdet.analysis.scene_view import SampleView
 from polarbevdet.data.loading.augment import resize_matrix
-from polarbevdet.data.classes import DETECTION_CLASSES
+from polarbevdet.data.classes import CAMERA_CHANNELS, DETECTION_CLASSES
 from polarbevdet.geometry.grids import BEVGrid, CartesianGrid, PolarGrid
 
 LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
+PANELS_PER_ROW = 3  # other rigs
 GT_COLOUR, PRED_COLOUR = "#00d000", "#1f6fff"
 GT_TEXT_COLOUR, PRED_TEXT_COLOUR = "#80f080", "#90b8ff"  # lighter tints: small labels on the dark BEV
 IMAGE_WIDTH = 560  # display width of each camera panel (px)
@@ -55,7 +59,7 @@ class CameraPanel:
 
 
 def camera_panels(view: SampleView, *, dataroot: str | os.PathLike, width: int = IMAGE_WIDTH) -> list[CameraPanel]:
-    """The sample's cameras (CAMERA_CHANNELS order) read and resized to `width` px."""
+    """The sample's cameras (the rig's slot order) read and resized to `width` px."""
     from PIL import Image
 
     from polarbevdet.data.loading.sensor_io import read_image_rgb
@@ -71,6 +75,17 @@ def camera_panels(view: SampleView, *, dataroot: str | os.PathLike, width: int =
                                pix_T_cam=np.asarray(cam.intrinsics, dtype=np.float64),
                                post_T_img=resize_matrix(scale)))
     return out
+
+
+def panel_layout(panels: Sequence[CameraPanel]) -> tuple[tuple[str, ...], ...]:
+    """Rows of channel names: `LAYOUT` for the nuScenes rig; otherwise `PANELS_PER_ROW` per row in azimuth order,
+    the camera with the largest yaw (most to the left, seen from the vehicle) first."""
+    channels = [p.channel for p in panels]
+    if sorted(channels) == sorted(CAMERA_CHANNELS):
+        return LAYOUT
+    yaw = [math.atan2(p.keyego_T_cam[1, 2], p.keyego_T_cam[0, 2]) for p in panels]  # optical axis in ego
+    order = [channels[i] for i in sorted(range(len(panels)), key=lambda i: (-yaw[i], i))]
+    return tuple(tuple(order[i:i + PANELS_PER_ROW]) for i in range(0, len(order), PANELS_PER_ROW))
 
 
 def project_wireframes(boxes: np.ndarray, panels: Sequence[CameraPanel]) -> tuple[np.ndarray, np.ndarray]:
@@ -91,11 +106,13 @@ def project_wireframes(boxes: np.ndarray, panels: Sequence[CameraPanel]) -> tupl
     geometry = {"bev_T_cam": t("keyego_T_cam"), "pix_T_cam": t("pix_T_cam"), "post_T_img": t("post_T_img")}
     b = torch.from_numpy(np.asarray(boxes, dtype=np.float64))  # M, 7
     uv, vis = project_edges(b, **geometry)  # N, M, 12, 2, 2 ; N, M, 12
-    h, w = panels[0].image.shape[:2]
-    kept = project_boxes(b, torch.zeros(m, dtype=torch.long), image_size=(h, w), **geometry)
     in_image = np.zeros((n, m), dtype=bool)  # N, M
-    for k, targets in enumerate(kept):
-        in_image[k, targets.index.numpy()] = True
+    for size in dict.fromkeys(p.image.shape[:2] for p in panels):  # the cameras of each displayed size together
+        cams = [k for k, p in enumerate(panels) if p.image.shape[:2] == size]
+        sub = {key: value[cams] for key, value in geometry.items()}
+        kept = project_boxes(b, torch.zeros(m, dtype=torch.long), image_size=size, **sub)
+        for k, targets in zip(cams, kept):
+            in_image[k, targets.index.numpy()] = True
     return uv.numpy(), vis.numpy() & in_image[:, :, None]
 
 
@@ -199,15 +216,23 @@ def _draw_grid(ax, grid: BEVGrid) -> str:
         ax.add_collection(LineCollection(_bev(np.concatenate([vertical, horizontal])), **style))
         thinned = f", 1 line in {max(kx, ky)} drawn" if max(kx, ky) > 1 else ""
         return f"Cartesian grid {grid.n_x} x {grid.n_y}{thinned}"
-    th = -math.pi + np.arange(grid.n_azimuth) * grid.azimuth_step  # N_θ  column edges
+    th = grid.column_edges()[:grid.n_azimuth + (0 if grid.periodic else 1)]  # column edges (a partial range: both ends)
     spokes = np.stack([np.stack([grid.r_min * np.cos(th), grid.r_min * np.sin(th)], -1),
                        np.stack([grid.r_max * np.cos(th), grid.r_max * np.sin(th)], -1)], axis=1)  # N_θ, 2, 2
     ax.add_collection(LineCollection(_bev(spokes), **style))
     k = _every(grid.radius_step)
-    for r in _lines_at(grid.r_min, grid.radius_step, grid.n_radius, k):
-        ax.add_patch(Circle((0, 0), r, fill=False, edgecolor=GRID_COLOUR, linewidth=0.3, alpha=0.45))
+    radii = _lines_at(grid.r_min, grid.radius_step, grid.n_radius, k)
+    if grid.periodic:
+        for r in radii:
+            ax.add_patch(Circle((0, 0), r, fill=False, edgecolor=GRID_COLOUR, linewidth=0.3, alpha=0.45))
+    else:  # arcs from θ0 to θ1, as polylines of 1° steps at most
+        a = np.linspace(grid.theta_min, grid.theta_max, max(2, math.ceil(math.degrees(grid.azimuth_span)) + 1))
+        arcs = radii[:, None, None] * np.stack([np.cos(a), np.sin(a)], -1)[None]  # L, A, 2
+        ax.add_collection(LineCollection(_bev(arcs), **style))
     thinned = f", 1 ring in {k} drawn" if k > 1 else ""
-    return f"polar grid {grid.n_azimuth} x {grid.n_radius}, {grid.r_min:g}-{grid.r_max:g} m{thinned}"
+    az = "" if grid.periodic else (f", azimuth {math.degrees(grid.theta_min):.4g} to "
+                                   f"{math.degrees(grid.theta_max):.4g} deg")
+    return f"polar grid {grid.n_azimuth} x {grid.n_radius}, {grid.r_min:g}-{grid.r_max:g} m{az}{thinned}"
 
 
 def _label_boxes(ax, fp: np.ndarray, texts: Sequence[str], colour: str, *, above: bool) -> None:
@@ -281,7 +306,8 @@ def _check_grid(grid_overlay) -> None:
 
 def render_sample(view: SampleView, *, dataroot: str | os.PathLike, grid_overlay: BEVGrid | None = None,
                   label_gt: bool = False, title: str = "", image_width: int = IMAGE_WIDTH):
-    """One figure: 2 x 3 cameras with wireframes + the BEV panel (module docstring; its axes' label is "bev").
+    """One figure: the camera panels with wireframes (`panel_layout`; each axes labelled with its channel) + the BEV
+    panel (module docstring; its axes' label is "bev").
 
     `grid_overlay`: the grid whose lines to draw in the BEV, or None. `label_gt`: class names on the GT too.
     """
@@ -292,24 +318,28 @@ def render_sample(view: SampleView, *, dataroot: str | os.PathLike, grid_overlay
     by_channel = {p.channel: k for k, p in enumerate(panels)}
     gt_uv, gt_vis = project_wireframes(view.gt, panels)
     pr_uv, pr_vis = project_wireframes(view.pred, panels)
-    ih, iw = panels[0].image.shape[:2]
+    layout = panel_layout(panels)
+    iw = panels[0].image.shape[1]
+    ih = max(p.image.shape[0] for p in panels)  # the height of a row of panels
+    cols, rows = max(len(r) for r in layout), len(layout)
     head = 28  # px for the title
-    bev = 2 * ih
-    width_px, height_px = 3 * iw + bev, 2 * ih + head
+    bev = max(2, rows) * ih
+    width_px, height_px = cols * iw + bev, max(2, rows) * ih + head
     dpi = 100
     fig = Figure(figsize=(width_px / dpi, height_px / dpi), dpi=dpi, facecolor="black")
-    for row, channels in enumerate(LAYOUT):
+    for row, channels in enumerate(layout):
         for col, ch in enumerate(channels):
             if ch not in by_channel:
                 continue
             k = by_channel[ch]
-            ax = fig.add_axes((col * iw / width_px, 1 - (head + (row + 1) * ih) / height_px, iw / width_px,
-                               ih / height_px), label=ch)
+            ph = panels[k].image.shape[0]  # top of its cell
+            ax = fig.add_axes((col * iw / width_px, 1 - (head + row * ih + ph) / height_px, iw / width_px,
+                               ph / height_px), label=ch)
             wires = [(_wire_segments(gt_uv[k], gt_vis[k], view.gt_scored), GT_COLOUR, "solid"),
                      (_wire_segments(gt_uv[k], gt_vis[k], ~view.gt_scored), GT_COLOUR, "dashed"),
                      (_wire_segments(pr_uv[k], pr_vis[k], np.ones(len(view.pred), bool)), PRED_COLOUR, "solid")]
             _draw_camera(ax, panels[k], wires)
-    ax = fig.add_axes((3 * iw / width_px, 0, bev / width_px, bev / height_px), label="bev")
+    ax = fig.add_axes((cols * iw / width_px, 0, bev / width_px, bev / height_px), label="bev")
     _draw_bev(ax, view, panels, grid_overlay=grid_overlay, label_gt=label_gt)
     fig.text(0.005, 1 - 4 / height_px, title, color="white", fontsize=10, va="top")
     fig.text(0.995, 1 - 4 / height_px, f"GT ({len(view.gt)})", color=GT_COLOUR, fontsize=10, va="top", ha="right")

@@ -52,7 +52,8 @@ ATTRIBUTES: tuple[str, ...] = (
 )
 ATTRIBUTE_SET: frozenset[str] = frozenset(ATTRIBUTES)
 
-# The 6 cameras in the order of the authors' configuration (official_implementation_facts §2).
+# The 6 nuScenes cameras in the order of the authors' configuration (official_implementation_facts §2): the camera
+# slots of a nuScenes dataroot's info files (other rigs: `data.nuscenes.selection.camera_rig`).
 CAMERA_CHANNELS: tuple[str, ...] = (
     "CAM_FRONT",
     "CAM_FRONT_RIGHT",

@@ -119,7 +119,8 @@ def predict_to_results(
             else:
                 dets = model.predict(batch)
             if revolve_step:
-                dets = unrevolve_detections([d.to("cpu") for d in dets], k=revolve_step, centers=centers)
+                dets = unrevolve_detections([d.to("cpu") for d in dets], k=revolve_step, centers=centers,
+                                            num_cameras=batch.geometry.num_cameras)  # one slot = 360° / N
             if transform_predictions is not None:
                 dets = [transform_predictions(d, i) for i, d in enumerate(dets)]
             out = batch_to_nuscenes(dets, sample_tokens=batch.sample_tokens, ego_T_bev=batch.ego_T_bev,

@@ -9,8 +9,6 @@ from typing import Callable, Mapping
 from polarbevdet.errors import UserError
 from polarbevdet.utils import typed_config
 
-# Full-size nuScenes camera images; the real intrinsics are given for this size.
-NUSCENES_IMAGE_SIZE: tuple[int, int] = (1600, 900)
 # The one source of the integer ranges: field -> (lowest, highest, note), checked by `validated` for the library
 # and the command line alike.
 INT_RANGES: dict[str, tuple[int, int, str]] = {
@@ -28,7 +26,9 @@ class SyntheticConfig:
     scenes:             number of scenes (`synth-0000`, ...), each ~`samples_per_scene / 2` seconds long.
     samples_per_scene:  key frames per scene at 2 Hz (nuScenes: ~40).
     objects_per_scene:  object instances placed along each scene's road (incl. a few non-detection objects).
-    resolution:         (width, height) of the rendered images; intrinsics are the real ones scaled to it.
+    resolution:         (width, height) of the rendered image of the rig's first camera (the others are scaled by
+                        the same factors per axis); intrinsics are the rig's scaled to it. None: the rig's default
+                        (nuscenes: 800x450); `validated()` fills it in.
     tables_only:        write the 13 tables (sample_data records included) but no image / LiDAR files;
                         num_lidar_pts and visibility are then analytic estimates (no ray casting).
     version:            name of the version folder (the `version` argument of NuScenes()).
@@ -39,13 +39,15 @@ class SyntheticConfig:
     lidar_azimuth_steps: LiDAR firings per revolution and beam (real HDL-32E in nuScenes: 1084).
     lidar_max_range:    metres; returns farther away are dropped.
     annotation_range:   metres from the ego (xy) within which objects are annotated in a key frame.
+    rig:                the camera rig: a bundled one (`camera_rig.BUNDLED_RIGS`: nuscenes, waymo5, front3) or a rig
+                        file FILE.json (`synthetic.camera_rig`).
     """
 
     seed: int = 0
     scenes: int = 4
     samples_per_scene: int = 10
     objects_per_scene: int = 80
-    resolution: tuple[int, int] = (800, 450)
+    resolution: tuple[int, int] | None = None
     tables_only: bool = False
     version: str = "v1.0-synth"
     val_fraction: float = 0.25
@@ -54,10 +56,11 @@ class SyntheticConfig:
     lidar_azimuth_steps: int = 1084
     lidar_max_range: float = 80.0
     annotation_range: float = 80.0
+    rig: str = "nuscenes"
 
     def validated(self, *, label: Callable[[str], str] | None = None) -> "SyntheticConfig":
         """Check every field; raise a one-line `UserError` naming the first bad one (as `label(field)` when given,
-        e.g. the command-line option)."""
+        e.g. the command-line option). Returns the config with `resolution` filled in (the rig's default)."""
         def bad(name: str, expected: str) -> UserError:
             if label is not None:
                 return UserError(f"{label(name)} {getattr(self, name)!r}: expected {expected}")
@@ -69,7 +72,12 @@ class SyntheticConfig:
                 raise bad(name, "an integer")
             if not lo <= value <= hi:
                 raise bad(name, f"an integer in [{lo}, {hi}]{note}")
-        res = self.resolution
+        from polarbevdet.synthetic.camera_rig import load_rig
+
+        if not isinstance(self.rig, str) or not self.rig:
+            raise bad("rig", "a bundled rig name or a rig file FILE.json")
+        rig = load_rig(self.rig)  # a one-line error naming the rig file and field
+        res = self.resolution if self.resolution is not None else rig.resolution
         if (not isinstance(res, tuple) or len(res) != 2 or not all(isinstance(v, int) for v in res)
                 or not (16 <= res[0] <= 4000 and 16 <= res[1] <= 4000)):
             raise bad("resolution", "(width, height) with 16 <= each <= 4000")
@@ -81,7 +89,9 @@ class SyntheticConfig:
             raise bad("lidar_max_range", "metres in [10, 250]")
         if not 10.0 <= float(self.annotation_range) <= 250.0:
             raise bad("annotation_range", "metres in [10, 250]")
-        return self
+        if min(min(size) for size in rig.image_sizes(res).values()) < 8:
+            raise bad("resolution", f"a size at which every camera of rig {rig.name} is at least 8 pixels wide and high")
+        return self if res == self.resolution else replace(self, resolution=res)
 
     def with_overrides(self, **changes: object) -> "SyntheticConfig":
         known = {f.name for f in fields(self)}

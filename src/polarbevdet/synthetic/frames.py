@@ -1,7 +1,7 @@
 """Key frames of a scene: timestamps, sensor poses, the rendered sensors and the annotations they imply.
 
-A key frame k has its LiDAR at `start + k * 0.5 s` (plus a few ms of jitter, as real nuScenes) and the six
-cameras a few ms earlier, each with its own ego pose. Annotations are the objects within
+A key frame k has its LiDAR at `start + k * 0.5 s` (plus a few ms of jitter, as real nuScenes) and the rig's
+cameras a few ms earlier (each camera's `SensorCalib.offset_us`), each with its own ego pose. Annotations are the objects within
 `annotation_range` of the ego at the LiDAR time, with boxes rounded as stored (translation and size to the
 millimetre), `num_lidar_pts` counted from the sweep with exactly those boxes, and visibility from the
 rendered images.
@@ -14,10 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from polarbevdet.data.nuscenes.attributes import MOVING_SPEED
-from polarbevdet.data.classes import CAMERA_CHANNELS
 from polarbevdet.synthetic.catalog import visibility_token
 from polarbevdet.synthetic.config import SyntheticConfig
-from polarbevdet.synthetic.sensors import CAMERA_OFFSETS_US, ego_matrix, rig
+from polarbevdet.synthetic.sensors import ego_matrix
 from polarbevdet.synthetic.world import SceneWorld, scene_rng
 from polarbevdet.geometry.transforms import quat_from_yaw
 
@@ -59,7 +58,7 @@ def scene_timing(world: SceneWorld, n_samples: int, seed: int) -> list[FrameTimi
     for k in range(n_samples):
         jitter = 0 if k == 0 else int(rng.integers(-4000, 4001))
         lidar = world.start_us + k * KEYFRAME_US + jitter
-        cams = {ch: lidar + CAMERA_OFFSETS_US[ch] + int(rng.integers(-300, 301)) for ch in CAMERA_CHANNELS}
+        cams = {c.channel: lidar + c.offset_us + int(rng.integers(-300, 301)) for c in world.sensors.cameras}
         out.append(FrameTiming(lidar, cams))
     return out
 
@@ -74,7 +73,7 @@ def global_T_ego(world: SceneWorld, us: int) -> np.ndarray:
 
 
 def global_T_sensor(world: SceneWorld, us: int, channel: str) -> np.ndarray:
-    return global_T_ego(world, us) @ rig(world.rig["calib_log"])[channel].ego_T_sensor
+    return global_T_ego(world, us) @ world.sensors[channel].ego_T_sensor
 
 
 def box_points_inside(points_global: np.ndarray, center: np.ndarray, wlh: np.ndarray, yaw: float) -> np.ndarray:

@@ -23,7 +23,8 @@ from typing import Iterator
 
 import numpy as np
 
-from polarbevdet.data.classes import CAMERA_CHANNELS, CATEGORY_TO_DETECTION, DETECTION_CLASSES, LIDAR_CHANNEL
+from polarbevdet.data.classes import CATEGORY_TO_DETECTION, DETECTION_CLASSES, LIDAR_CHANNEL
+from polarbevdet.synthetic.camera_rig import DEFAULT_RIG, load_rig, rig_json
 from polarbevdet.synthetic.config import SyntheticConfig
 from polarbevdet.synthetic.estimate import estimate_counts
 from polarbevdet.synthetic.frames import (FrameAnnotations, FrameTiming, annotations_at, global_T_ego,
@@ -37,18 +38,34 @@ FORMAT_VERSION = 1
 
 
 # -- one key frame with files ------------------------------------------------------------------------
+class Renderers:
+    """One `Renderer` per image size of a scene (its pixel grids), made when first needed."""
+
+    def __init__(self, world: SceneWorld, first=None) -> None:
+        self.world = world
+        self._by_size = {} if first is None else {(first.width, first.height): first}
+
+    def get(self, width: int, height: int):
+        from polarbevdet.synthetic.render import Renderer
+
+        if (width, height) not in self._by_size:
+            self._by_size[(width, height)] = Renderer(self.world, width, height)
+        return self._by_size[(width, height)]
+
+
 def render_sample(world: SceneWorld, renderer, timing: FrameTiming, config: SyntheticConfig,
                   root: Path | None) -> tuple[FrameAnnotations, dict]:
-    """Ray-cast the LiDAR, render the six cameras, write their files under `root` (if given), annotate.
+    """Ray-cast the LiDAR, render the rig's cameras, write their files under `root` (if given), annotate.
 
-    Returns the annotations and the sensor outputs {'sweep', 'renders', 'global_T_lidar'} (for tests).
+    `renderer`: a `Renderers`, or one `Renderer` (used for the images of its size). Returns the annotations and
+    the sensor outputs {'sweep', 'renders', 'global_T_lidar'} (for tests).
     """
     from polarbevdet.synthetic.lidar import cast_sweep
     from polarbevdet.synthetic.render import CameraView
-    from polarbevdet.synthetic.sensors import rig
 
-    calib = rig(world.rig["calib_log"])
-    width, height = config.resolution
+    renderers = renderer if isinstance(renderer, Renderers) else Renderers(world, renderer)
+    calib = world.sensors
+    sizes = calib.image_sizes(config.resolution)
     t_lidar = scene_time(world, timing.lidar_us)
     global_T_lidar = global_T_sensor(world, timing.lidar_us, LIDAR_CHANNEL)
     sweep = cast_sweep(world, world.cuboids_at(t_lidar), global_T_lidar, config.lidar_azimuth_steps,
@@ -57,11 +74,12 @@ def render_sample(world: SceneWorld, renderer, timing: FrameTiming, config: Synt
     visible: Counter = Counter()
     covered: Counter = Counter()
     renders = {}
-    for channel in CAMERA_CHANNELS:
+    for channel in calib.channels:
         us = timing.camera_us[channel]
+        width, height = sizes[channel]
         view = CameraView(calib[channel].scaled_intrinsic(width, height),
                           np.linalg.inv(global_T_sensor(world, us, channel)), width, height)
-        out = renderer.render(view, world.cuboids_at(scene_time(world, us)), scene_time(world, us))
+        out = renderers.get(width, height).render(view, world.cuboids_at(scene_time(world, us)), scene_time(world, us))
         ids = out.ids[out.ids >= 0]
         if ids.size:
             counts = np.bincount(ids)
@@ -81,9 +99,7 @@ def render_sample(world: SceneWorld, renderer, timing: FrameTiming, config: Synt
 
 def tables_only_annotations(world: SceneWorld, timings: list[FrameTiming], config: SyntheticConfig) -> list:
     """Annotations of every key frame with analytic point counts and visibility (no rendering)."""
-    from polarbevdet.synthetic.sensors import rig
-
-    lidar_z = rig(world.rig["calib_log"])[LIDAR_CHANNEL].translation[2]
+    lidar_z = world.sensors.lidar.translation[2]
     wlh = np.array([a.size_wlh for a in world.actors]).reshape(-1, 3)
     out = []
     for tim in timings:
@@ -103,11 +119,9 @@ _CACHE: dict = {}
 def _render_task(task: tuple) -> tuple[int, list[tuple[int, FrameAnnotations]]]:
     """Render some key frames of one scene (files are written by the worker)."""
     config, scene_index, samples, root = task
-    from polarbevdet.synthetic.render import Renderer
-
     if _CACHE.get("key") != (config, scene_index):
         world = build_scene(config, scene_index, geometry=True)
-        _CACHE.update(key=(config, scene_index), world=world, renderer=Renderer(world, *config.resolution),
+        _CACHE.update(key=(config, scene_index), world=world, renderer=Renderers(world),
                       timings=scene_timing(world, config.samples_per_scene, config.seed))
     world, renderer, timings = _CACHE["world"], _CACHE["renderer"], _CACHE["timings"]
     return scene_index, [(k, render_sample(world, renderer, timings[k], config, Path(root))[0]) for k in samples]
@@ -213,7 +227,7 @@ def make_synthetic(out_dir: str | os.PathLike, config: SyntheticConfig = Synthet
 
     Returns a summary: counts, seconds and the rate in samples/s.
     """
-    config = config.validated()
+    config = config.validated()  # the rig is read (and checked) here, before the workers fork
     folder = OutputFolder(out_dir, command="make-synthetic", marker=False)  # synthetic.json is its marker
     n_total = config.scenes * config.samples_per_scene
     workers = config.workers if config.workers >= 0 else min(os.cpu_count() or 1, 8)
@@ -235,7 +249,8 @@ def make_synthetic(out_dir: str | os.PathLike, config: SyntheticConfig = Synthet
     return {
         "out_dir": str(folder.path), "version": config.version, "scenes": config.scenes, "samples": n_total,
         "annotations": counts["sample_annotation"], "instances": counts["instance"],
-        "images": 0 if config.tables_only else n_total * len(CAMERA_CHANNELS), "tables_only": config.tables_only,
+        "images": 0 if config.tables_only else n_total * len(load_rig(config.rig).channels),
+        "tables_only": config.tables_only, "rig": config.rig,
         "workers": workers if pool is not None else 0,
         "splits": {k: len(v) for k, v in splits.items() if k in ("train", "val")},
         "boxes_per_class": {c: stats.get(c, 0) for c in DETECTION_CLASSES},
@@ -245,8 +260,9 @@ def make_synthetic(out_dir: str | os.PathLike, config: SyntheticConfig = Synthet
 
 def _generate(config: SyntheticConfig, tmp: Path, pool, workers: int, bar, stats: Counter) -> tuple:
     """Everything inside the temporary folder; returns (scene names, splits, table record counts)."""
+    rig = load_rig(config.rig)
     if not config.tables_only:
-        for ch in (*CAMERA_CHANNELS, LIDAR_CHANNEL):
+        for ch in (*rig.channels, LIDAR_CHANNEL):
             (tmp / "samples" / ch).mkdir(parents=True, exist_ok=True)
     writer = TableWriter(config)
     stream = TableStream(tmp / config.version)
@@ -266,27 +282,34 @@ def _generate(config: SyntheticConfig, tmp: Path, pool, workers: int, bar, stats
     provenance = {"generator": "polarbevdet make-synthetic", "format_version": FORMAT_VERSION,
                   "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()
                              if k != "workers"}}
+    if rig.path is not None:  # a rig file: its content, so that the dataroot can be made again without it
+        provenance["rig_definition"] = rig.definition()
+        (tmp / "rig.json").write_text(rig_json(rig), encoding="utf-8")
     (tmp / MARKER).write_text(json.dumps(provenance, indent=1) + "\n", encoding="utf-8")
     (tmp / "README.md").write_text(_readme(config, names, splits, stream.counts, stats), encoding="utf-8")
     return names, splits, stream.counts
 
 
 def regenerate_command(config: SyntheticConfig, out: str = "DIR") -> str:
-    """The `polarbev make-synthetic` command line that produces this configuration."""
+    """The `polarbev make-synthetic` command line that produces this configuration (a rig file is named by the
+    copy a dataroot holds, `rig.json`)."""
     default = SyntheticConfig()
     flags = [("seed", "--seed"), ("scenes", "--scenes"), ("samples_per_scene", "--samples-per-scene"),
              ("objects_per_scene", "--objects-per-scene"), ("version", "--version"),
              ("lidar_azimuth_steps", "--lidar-azimuth-steps"), ("jpeg_quality", "--jpeg-quality")]
     parts = ["polarbev make-synthetic", "--out", out]
+    if config.rig != default.rig:
+        parts += ["--rig", config.rig if load_rig(config.rig).path is None else "rig.json"]
     for field, flag in flags:
         if getattr(config, field) != getattr(default, field):
             parts += [flag, str(getattr(config, field))]
-    if config.resolution != default.resolution:
-        parts += ["--resolution", f"{config.resolution[0]}x{config.resolution[1]}"]
+    resolution = config.validated().resolution
+    if resolution != load_rig(config.rig).resolution:
+        parts += ["--resolution", f"{resolution[0]}x{resolution[1]}"]
     if config.tables_only:
         parts.append("--tables-only")
     other = [f.name for f in fields(config) if f.name not in {x for x, _ in flags} | {
-        "resolution", "tables_only", "workers"} and getattr(config, f.name) != getattr(default, f.name)]
+        "resolution", "tables_only", "workers", "rig"} and getattr(config, f.name) != getattr(default, f.name)]
     if other:  # only settable from Python
         return f"make_synthetic(out, SyntheticConfig(...)) with {', '.join(other)} changed"
     return " ".join(parts)
@@ -294,17 +317,22 @@ def regenerate_command(config: SyntheticConfig, out: str = "DIR") -> str:
 
 def _readme(config: SyntheticConfig, names: list[str], splits: dict, counts: dict, stats: Counter) -> str:
     """README of a generated dataroot (deterministic: no timings)."""
+    rig = load_rig(config.rig)
     per_class = ", ".join(f"{c} {stats.get(c, 0)}" for c in DETECTION_CLASSES)
+    sizes = sorted(set(rig.image_sizes(config.resolution).values()), reverse=True)
     files = "no sensor files (tables only)" if config.tables_only else (
-        f"{len(names) * config.samples_per_scene * len(CAMERA_CHANNELS)} JPEG images "
-        f"({config.resolution[0]}x{config.resolution[1]}) and {len(names) * config.samples_per_scene} LIDAR_TOP sweeps")
+        f"{len(names) * config.samples_per_scene * len(rig.channels)} JPEG images "
+        f"({', '.join(f'{w}x{h}' for w, h in sizes)}) and {len(names) * config.samples_per_scene} LIDAR_TOP sweeps")
+    cameras = "" if rig.name == DEFAULT_RIG else (
+        f"\n- Cameras (rig `{rig.name}`{', from rig.json' if rig.path else ''}): {', '.join(rig.channels)}; "
+        f"{rig.description}.")
     return f"""# Synthetic nuScenes-format dataroot
 
 Generated by `polarbevdet` (`polarbev make-synthetic`); the official nuscenes-devkit loads it:
 `NuScenes(version="{config.version}", dataroot=<this folder>)`.
 
 - {len(names)} scenes x {config.samples_per_scene} key frames (2 Hz), {counts["sample_annotation"]} annotations of
-  {counts["instance"]} objects; {files}.
+  {counts["instance"]} objects; {files}.{cameras}
 - Annotations per detection class: {per_class}.
 - Splits (`{config.version}/splits.json`): train = {", ".join(splits["train"]) or "-"}; val =
   {", ".join(splits["val"]) or "-"}. The same lists are also named `synth_train` / `synth_val`, which the devkit
@@ -316,12 +344,21 @@ Regenerate (byte-identical on the same software stack):
     {regenerate_command(config)}
 
 ## Licence
-Everything here is synthetic: the images, point clouds, poses, scenes and annotations are rendered
+{_licence(rig)}
+"""
+
+
+def _licence(rig) -> str:
+    if rig.name == DEFAULT_RIG:
+        return """Everything here is synthetic: the images, point clouds, poses, scenes and annotations are rendered
 procedurally from a random seed and contain no nuScenes sensor data. The camera and LiDAR calibration values
 (`calibrated_sensor`) are those of the public nuScenes rig (nuScenes, Motional; CC BY-NC-SA 4.0), used as
 facts about the sensor geometry. Scene names (`synth-NNNN`), tokens and log names are synthetic. The data are
-distributed with polarbevdet under its licence (Apache-2.0).
-"""
+distributed with polarbevdet under its licence (Apache-2.0)."""
+    return f"""Everything here is synthetic: the images, point clouds, poses, scenes and annotations are rendered
+procedurally from a random seed and contain no recorded sensor data. The calibration values
+(`calibrated_sensor`) are those of the camera rig `{rig.name}`; where its numbers come from: {rig.source or "not stated"}
+Scene names (`synth-NNNN`), tokens and log names are synthetic."""
 
 
 class _Progress:

@@ -1,8 +1,10 @@
-"""The real nuScenes sensor rig, sensor timing and the ego / sensor poses of a synthetic scene.
+"""Calibrated sensors, the real nuScenes rig, sensor timing and the ego / sensor poses of a synthetic scene.
 
-Calibrations come from `resources/camera_calibrations.json` (real calibrated_sensor records of the two
-vehicles n015 and n008). Intrinsics are given for 1600x900 images and scaled to the rendered size:
-`K' = diag(W / 1600, H / 900, 1) K`, the rule an image resize applies to pixel coordinates.
+`SensorCalib` is one calibrated sensor of a rig (`synthetic.camera_rig`: the bundled rigs and rig files). The
+nuScenes calibrations come from `resources/camera_calibrations.json` (real calibrated_sensor records of the two
+vehicles n015 and n008; `rig(calib_log)`). Intrinsics are given for the full-size image (nuScenes: 1600x900)
+and scaled to the rendered size: `K' = diag(W / 1600, H / 900, 1) K`, the rule an image resize applies to
+pixel coordinates.
 
 Timing follows real nuScenes key frames: the sample timestamp is the LIDAR_TOP timestamp, and the six
 cameras fire 0.5-43 ms before it as the spinning LiDAR sweeps past their direction (offsets measured on the
@@ -17,10 +19,11 @@ from functools import lru_cache
 import numpy as np
 
 from polarbevdet.data.classes import CAMERA_CHANNELS, LIDAR_CHANNEL
-from polarbevdet.synthetic.config import NUSCENES_IMAGE_SIZE
 from polarbevdet.geometry.transforms import make_transform
 from polarbevdet.resources import load_resource_json
 
+# Full-size nuScenes camera images; the real intrinsics are given for this size.
+NUSCENES_IMAGE_SIZE: tuple[int, int] = (1600, 900)
 # Camera timestamp minus LiDAR timestamp (µs) on a real nuScenes key frame (scene-0061, first sample).
 CAMERA_OFFSETS_US: dict[str, int] = {
     "CAM_FRONT": -35491, "CAM_FRONT_RIGHT": -27612, "CAM_BACK_RIGHT": -20058, "CAM_BACK": -10426,
@@ -36,15 +39,23 @@ class SensorCalib:
     channel: str
     translation: tuple[float, float, float]
     rotation: tuple[float, float, float, float]  # w, x, y, z
-    intrinsic: tuple[tuple[float, ...], ...] | None  # 3x3 of the 1600x900 image, None for the LiDAR
+    intrinsic: tuple[tuple[float, ...], ...] | None  # 3x3 of the full-size image, None for the LiDAR
+    image_size: tuple[int, int] = NUSCENES_IMAGE_SIZE  # (width, height) of the full-size image (cameras)
+    time_offset_us: int | None = None  # camera minus LiDAR timestamp (None: CAMERA_OFFSETS_US of the channel)
 
     @property
     def ego_T_sensor(self) -> np.ndarray:
         return make_transform(np.array(self.rotation), np.array(self.translation))
 
+    @property
+    def offset_us(self) -> int:
+        """Camera minus LiDAR timestamp of a key frame (µs)."""
+        return self.time_offset_us if self.time_offset_us is not None else CAMERA_OFFSETS_US[self.channel]
+
     def scaled_intrinsic(self, width: int, height: int) -> np.ndarray:
+        """pix_T_cam of the image rendered at width x height: K scaled by the resize of the full-size image."""
         k = np.array(self.intrinsic, dtype=np.float64)
-        s = np.diag([width / NUSCENES_IMAGE_SIZE[0], height / NUSCENES_IMAGE_SIZE[1], 1.0])
+        s = np.diag([width / self.image_size[0], height / self.image_size[1], 1.0])
         return s @ k
 
 

@@ -7,11 +7,14 @@ ego and of every object at any time come from closed-form lane motions (`road.La
 Layout across the road (t > 0 is left of the +s direction): traffic lanes, optional bike lane and parking
 band, a kerb (0.15 m high), the sidewalk (furniture band near the kerb, walking band, frontage band) and
 buildings set back from it. Scenes of vehicle n015 (Singapore) drive on the left, n008 (Boston) on the right.
+Logs alternate between those two places; the sensors of a scene are its log's vehicle of the configured rig
+(`config.rig`, `synthetic.camera_rig`: for the nuScenes rig the same two vehicles), `SceneWorld.sensors`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +26,9 @@ from polarbevdet.synthetic.parts import CuboidSet, static_box
 from polarbevdet.synthetic.placement import Actor, Band, place_actors
 from polarbevdet.synthetic.road import LaneMotion, Road, SpeedProfile, batch_motions
 
+if TYPE_CHECKING:
+    from polarbevdet.synthetic.camera_rig import VehicleRig
+
 KERB_W, KERB_H = 0.3, 0.15
 SCENES_PER_LOG = 10
 # Expected radar detections of an unoccluded object at 0 m; they fade with distance and occlusion.
@@ -30,7 +36,7 @@ RADAR_RATE = {"car": 4.0, "truck": 6.0, "bus": 8.0, "bendy_bus": 7.0, "trailer":
               "motorcycle": 1.5, "bicycle": 0.6, "pedestrian": 0.4, "child": 0.3, "worker": 0.5,
               "police_officer": 0.4, "traffic_cone": 0.15, "barrier": 0.6, "bin": 0.3, "debris": 0.1,
               "bicycle_rack": 0.5}
-# Vehicles of the real rig (resources/camera_calibrations.json) and where they drove.
+# Vehicles of the real rig (resources/camera_calibrations.json) and where they drove: the places of the logs.
 RIGS = (
     {"vehicle": "n015", "calib_log": "n015-2018-07-24-11-22-45+0800", "tz": "+0800", "left_hand": True,
      "locations": ("singapore-onenorth", "singapore-queenstown", "singapore-hollandvillage")},
@@ -70,6 +76,7 @@ class SceneWorld:
     seed: int = 0
     furniture: list[tuple[str, float, float]] = field(default_factory=list)  # (kind, s, t) of trees / poles
     info: dict = field(default_factory=dict)
+    sensors: "VehicleRig | None" = None  # the calibrated cameras and LiDAR of this scene's vehicle
 
     def ego_pose(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Ego (x, y, yaw, pitch, roll) at scene times t; z is 0 (rear axle on the ground)."""
@@ -277,9 +284,12 @@ def _kerbs(road: Road, info: dict, s_lo: float, s_hi: float) -> list[CuboidSet]:
 
 def build_scene(config: SyntheticConfig, scene_index: int, geometry: bool = True) -> SceneWorld:
     """The world of scene `scene_index` (everything but the per-frame rendering); see `finalize`."""
+    from polarbevdet.synthetic.camera_rig import load_rig
+
     rng = scene_rng(config.seed, scene_index)
     log_index = scene_index // SCENES_PER_LOG
-    rig = RIGS[log_index % len(RIGS)]
+    sensors = load_rig(config.rig).vehicle(log_index)
+    rig = {**RIGS[log_index % len(RIGS)], "vehicle": sensors.name, "calib_log": sensors.calib_log}
     location = rig["locations"][(log_index // len(RIGS)) % len(rig["locations"])]
     kappa = 0.0 if rng.random() < 0.5 else float(rng.choice([-1, 1]) / rng.uniform(300.0, 900.0))
     road = Road(origin=(float(rng.uniform(300, 2000)), float(rng.uniform(300, 2000))),
@@ -328,7 +338,7 @@ def build_scene(config: SyntheticConfig, scene_index: int, geometry: bool = True
     world = SceneWorld(index=scene_index, name=f"synth-{scene_index:04d}", rig=rig, location=location,
                        log_index=log_index, start_us=start_us, road=road, ground=ground, lighting=lighting,
                        static=CuboidSet.empty(), actors=[], ego=ego, ego_tilt=ego_tilt, bands=bands,
-                       duration=duration, seed=config.seed, furniture=furniture, info=info)
+                       duration=duration, seed=config.seed, furniture=furniture, info=info, sensors=sensors)
     world.actors = place_actors(world, config.objects_per_scene, scene_rng(config.seed, scene_index, 1),
                                 ego_lane=ego_lane)
     world.finalize(geometry)

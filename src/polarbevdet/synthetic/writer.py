@@ -17,9 +17,10 @@ import numpy as np
 
 from polarbevdet.data.classes import ATTRIBUTES, LIDAR_CHANNEL, TABLE_NAMES
 from polarbevdet.synthetic.catalog import ATTRIBUTE_DESCRIPTIONS, CATEGORIES, VISIBILITY_LEVELS
+from polarbevdet.synthetic.camera_rig import load_rig
 from polarbevdet.synthetic.config import SyntheticConfig
 from polarbevdet.synthetic.frames import FrameAnnotations, FrameTiming, scene_time
-from polarbevdet.synthetic.sensors import SENSOR_CHANNELS, ego_quaternion, rig
+from polarbevdet.synthetic.sensors import ego_quaternion
 from polarbevdet.synthetic.world import SceneWorld
 
 Record = dict
@@ -39,14 +40,17 @@ class TableWriter:
     """Accumulates the records of all scenes; `write(folder)` dumps the version folder."""
 
     def __init__(self, config: SyntheticConfig) -> None:
-        self.config = config
+        self.config = config = config.validated()
+        rig = load_rig(config.rig)
+        self.sensor_channels: tuple[str, ...] = (*rig.channels, LIDAR_CHANNEL)  # the cameras, then LIDAR_TOP
+        self.image_sizes = rig.image_sizes(config.resolution)  # channel -> (width, height)
         self.tables: dict[str, list[Record]] = {name: [] for name in TABLE_NAMES}
         self._logs: dict[int, Record] = {}
         self._maps: dict[str, Record] = {}
         self._calib: dict[tuple[int, str], str] = {}
         self.category_token = {name: self.token("category", name) for name, _ in CATEGORIES}
         self.attribute_token = {name: self.token("attribute", name) for name in ATTRIBUTES}
-        self.sensor_token = {ch: self.token("sensor", ch) for ch in SENSOR_CHANNELS}
+        self.sensor_token = {ch: self.token("sensor", ch) for ch in self.sensor_channels}
         self.tables["category"] = [{"token": self.category_token[n], "name": n, "description": d}
                                    for n, d in CATEGORIES]
         self.tables["attribute"] = [{"token": self.attribute_token[n], "name": n,
@@ -55,7 +59,8 @@ class TableWriter:
                                                      f"{min(int(hi * 100), 100)}%", "token": tok, "level": lvl}
                                      for tok, lvl, lo, hi in VISIBILITY_LEVELS]
         self.tables["sensor"] = [{"token": self.sensor_token[ch], "channel": ch,
-                                  "modality": "lidar" if ch == LIDAR_CHANNEL else "camera"} for ch in SENSOR_CHANNELS]
+                                  "modality": "lidar" if ch == LIDAR_CHANNEL else "camera"}
+                                 for ch in self.sensor_channels]
 
     def token(self, kind: str, *ids: object) -> str:
         key = "|".join([str(self.config.seed), kind, *map(str, ids)])
@@ -92,10 +97,10 @@ class TableWriter:
     def _calibrated(self, world: SceneWorld, channel: str) -> str:
         key = (world.log_index, channel)
         if key not in self._calib:
-            cal = rig(world.rig["calib_log"])[channel]
+            cal = world.sensors[channel]
             tok = self.token("calibrated_sensor", world.log_index, channel)
-            w, h = self.config.resolution
-            k = [] if cal.intrinsic is None else [list(map(float, r)) for r in cal.scaled_intrinsic(w, h)]
+            k = [] if cal.intrinsic is None else [list(map(float, r)) for r in cal.scaled_intrinsic(
+                *self.image_sizes[channel])]
             self.tables["calibrated_sensor"].append({
                 "token": tok, "sensor_token": self.sensor_token[channel], "translation": list(cal.translation),
                 "rotation": list(cal.rotation), "camera_intrinsic": k})
@@ -107,13 +112,13 @@ class TableWriter:
         log_token = self._log(world)
         scene_token = self.token("scene", world.index)
         sample_tokens = self.tokens("sample", (world.index,), list(range(len(timings))))
-        width, height = self.config.resolution
         for k, (tok, tim) in enumerate(zip(sample_tokens, timings)):
             self.tables["sample"].append({
                 "token": tok, "timestamp": tim.lidar_us, "prev": sample_tokens[k - 1] if k else "",
                 "next": sample_tokens[k + 1] if k + 1 < len(timings) else "", "scene_token": scene_token})
-        for channel in SENSOR_CHANNELS:
+        for channel in self.sensor_channels:
             calib = self._calibrated(world, channel)
+            width, height = self.image_sizes.get(channel, (0, 0))
             sd_tokens = self.tokens("sample_data", (world.index,), [f"{k}|{channel}" for k in range(len(timings))])
             stamps = [tim.lidar_us if channel == LIDAR_CHANNEL else tim.camera_us[channel] for tim in timings]
             x, y, yaw, pitch, roll = world.ego_pose(np.array([scene_time(world, ts) for ts in stamps]))

@@ -1,7 +1,8 @@
 """Sample records as columns: the in-memory form of an info file (layout: docs/info_format.md).
 
-`InfoColumns` holds the arrays of the info format (per sample `S`, per camera slot `S, 6`, per GT box `M`
-grouped by `box_offsets`; strings as fixed-width UTF-8 bytes or codes into a vocabulary) and is what
+`InfoColumns` holds the arrays of the info format (per sample `S`, per camera slot `S, N` for the N cameras of
+the rig `camera_channels`, per GT box `M` grouped by `box_offsets`; strings as fixed-width UTF-8 bytes or codes
+into a vocabulary) and is what
 `samples.load_sample_columns` builds, `prepare-data` subsets per split, `infos.save_infos` writes and
 `infos.load_infos` maps back. `RecordBuilder` turns rows into `SampleRecord`s (for `load_samples` and
 `InfoSet[i]`); `columns_from_records` goes the other way, for records built elsewhere.
@@ -19,12 +20,11 @@ from polarbevdet.data.classes import CAMERA_CHANNELS, CLASS_INDEX
 from polarbevdet.data.infofiles.records import CameraRecord, GTBoxes, LidarRecord, SampleRecord
 from polarbevdet.errors import UserError
 
-NUM_CAMERAS = len(CAMERA_CHANNELS)
-CAMERA_SLOT = {ch: i for i, ch in enumerate(CAMERA_CHANNELS)}
-_NC = NUM_CAMERAS
+_NC = "N"  # in a trailing shape: the number of cameras of the rig (`camera_channels`)
 
-# name -> (leading axis, dtype kind, trailing shape); leading axis S (per sample), S+1, or M (per box).
-SCHEMA: dict[str, tuple[str, str, tuple[int, ...]]] = {
+# name -> (leading axis, dtype kind, trailing shape); leading axis S (per sample), S+1, or M (per box); "N" in a
+# trailing shape is the rig's number of cameras (`trailing_shape`).
+SCHEMA: dict[str, tuple[str, str, tuple[int | str, ...]]] = {
     "sample_token": ("S", "S", ()), "scene_token": ("S", "S", ()), "scene_name": ("S", "S", ()),
     "timestamp": ("S", "i8", ()), "prev": ("S", "S", ()), "next": ("S", "S", ()),
     "lidar_path": ("S", "S", ()), "lidar_timestamp": ("S", "i8", ()), "lidar_sd_token": ("S", "S", ()),
@@ -43,12 +43,19 @@ SCHEMA: dict[str, tuple[str, str, tuple[int, ...]]] = {
 }
 
 
+def trailing_shape(tail: tuple[int | str, ...], cameras: int) -> tuple[int, ...]:
+    """A `SCHEMA` trailing shape with "N" replaced by the rig's number of cameras."""
+    return tuple(cameras if d == _NC else int(d) for d in tail)
+
+
 @dataclass
 class InfoColumns:
-    """The arrays of `SCHEMA` and the vocabularies of the coded string columns ({"attribute", "visibility"})."""
+    """The arrays of `SCHEMA`, the vocabularies of the coded string columns ({"attribute", "visibility"}) and the
+    rig: the camera channel of each camera slot (the `cam_*` columns' axis N)."""
 
     arrays: dict[str, np.ndarray]
     vocab: dict[str, list[str]]
+    camera_channels: tuple[str, ...] = CAMERA_CHANNELS
 
     @property
     def num_samples(self) -> int:
@@ -72,7 +79,7 @@ class InfoColumns:
             elif axis == "M":
                 out[name] = self.arrays[name][box_rows]
         out["box_offsets"] = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        return InfoColumns(out, {k: list(v) for k, v in self.vocab.items()})
+        return InfoColumns(out, {k: list(v) for k, v in self.vocab.items()}, tuple(self.camera_channels))
 
 
 def bytes_array(strings: Sequence[str], shape: tuple[int, ...] | None = None) -> np.ndarray:
@@ -148,8 +155,23 @@ class CodedAnnotations:
 
 
 # -- records -> columns ---------------------------------------------------------------------------------------
-def columns_from_records(samples: Sequence[SampleRecord]) -> InfoColumns:
-    """The columns of `SampleRecord`s built elsewhere (e.g. by hand in tests)."""
+def records_rig(samples: Sequence[SampleRecord]) -> tuple[str, ...]:
+    """The camera slots of records built elsewhere: the channels they name, nuScenes cameras first in
+    `CAMERA_CHANNELS` order (all six of them whenever every channel is a nuScenes one, as the info files always
+    had), then other channels in the order they first appear."""
+    names = list(dict.fromkeys(c.channel for r in samples for c in r.cameras))
+    if all(ch in CAMERA_CHANNELS for ch in names):
+        return CAMERA_CHANNELS
+    return tuple([c for c in CAMERA_CHANNELS if c in names] + [c for c in names if c not in CAMERA_CHANNELS])
+
+
+def columns_from_records(samples: Sequence[SampleRecord],
+                         camera_channels: Sequence[str] | None = None) -> InfoColumns:
+    """The columns of `SampleRecord`s built elsewhere (e.g. by hand in tests); `camera_channels`: the rig's slots
+    (default `records_rig`)."""
+    rig = tuple(camera_channels) if camera_channels is not None else records_rig(samples)
+    slot_of = {ch: i for i, ch in enumerate(rig)}
+    nc = len(rig)
     s = len(samples)
     a: dict[str, np.ndarray] = {}
     for name, get in (("sample_token", lambda r: r.token), ("scene_token", lambda r: r.scene_token),
@@ -163,7 +185,7 @@ def columns_from_records(samples: Sequence[SampleRecord]) -> InfoColumns:
 
     cams = [(i, c) for i, r in enumerate(samples) for c in r.cameras]
     try:
-        flat_idx = [i * _NC + CAMERA_SLOT[c.channel] for i, c in cams]
+        flat_idx = [i * nc + slot_of[c.channel] for i, c in cams]
     except KeyError as exc:
         raise ValueError(f"unknown camera channel {exc.args[0]!r}") from None
     idx = np.asarray(flat_idx, dtype=np.int64)
@@ -171,7 +193,7 @@ def columns_from_records(samples: Sequence[SampleRecord]) -> InfoColumns:
         raise ValueError("a sample lists the same camera channel twice")
     cam = [c for _, c in cams]
     a.update(scatter_cameras(
-        s, idx, paths=[c.image_path for c in cam], sd_tokens=[c.sample_data_token for c in cam],
+        s, idx, cameras=nc, paths=[c.image_path for c in cam], sd_tokens=[c.sample_data_token for c in cam],
         timestamps=np.array([c.timestamp for c in cam], dtype=np.int64),
         intrinsics=np.array([c.intrinsics for c in cam], dtype=np.float64).reshape(-1, 3, 3),
         ego_T_cam=np.array([c.ego_T_cam for c in cam], dtype=np.float64).reshape(-1, 4, 4),
@@ -202,30 +224,32 @@ def columns_from_records(samples: Sequence[SampleRecord]) -> InfoColumns:
     m = int(a["box_offsets"][-1])
     if any(len(a[k]) != m for k, (axis, _, _) in SCHEMA.items() if axis == "M"):
         raise ValueError("GT boxes: the per-box fields of a sample have different lengths")
-    return InfoColumns(a, {"attribute": vocab_attr, "visibility": vocab_vis})
+    return InfoColumns(a, {"attribute": vocab_attr, "visibility": vocab_vis}, rig)
 
 
-def scatter_cameras(s: int, slot: np.ndarray, *, paths: Sequence[str] | np.ndarray,
+def scatter_cameras(s: int, slot: np.ndarray, *, cameras: int, paths: Sequence[str] | np.ndarray,
                     sd_tokens: Sequence[str] | np.ndarray, timestamps: np.ndarray, intrinsics: np.ndarray,
                     ego_T_cam: np.ndarray, global_T_ego: np.ndarray, width: np.ndarray,
                     height: np.ndarray) -> dict[str, np.ndarray]:
-    """The `cam_*` columns (S, 6, ...) from K camera records at flat slots `slot` = sample * 6 + camera index;
-    absent slots hold zeros, identity transforms and empty strings."""
+    """The `cam_*` columns (S, N, ...) of a rig of N = `cameras` cameras from K camera records at flat slots
+    `slot` = sample * N + camera index; absent slots hold zeros, identity transforms and empty strings."""
+    nc = int(cameras)
+
     def fill(values: np.ndarray, tail: tuple[int, ...], dtype, empty) -> np.ndarray:
-        out = np.empty((s * _NC, *tail), dtype=dtype)
+        out = np.empty((s * nc, *tail), dtype=dtype)
         out[...] = empty
         out[slot] = values
-        return out.reshape(s, _NC, *tail)
+        return out.reshape(s, nc, *tail)
 
     def strings(values: Sequence[str] | np.ndarray) -> np.ndarray:  # as bytes_array of all slots, "" where absent
         present = trimmed_bytes(values) if isinstance(values, np.ndarray) else bytes_array(values)
-        out = np.zeros(s * _NC, dtype=present.dtype)
+        out = np.zeros(s * nc, dtype=present.dtype)
         out[slot] = present
-        return out.reshape(s, _NC)
+        return out.reshape(s, nc)
 
-    present = np.zeros(s * _NC, dtype=bool)
+    present = np.zeros(s * nc, dtype=bool)
     present[slot] = True
-    return {"cam_present": present.reshape(s, _NC), "cam_timestamp": fill(timestamps, (), np.int64, 0),
+    return {"cam_present": present.reshape(s, nc), "cam_timestamp": fill(timestamps, (), np.int64, 0),
             "cam_intrinsics": fill(intrinsics, (3, 3), np.float64, 0.0),
             "cam_ego_T_cam": fill(ego_T_cam, (4, 4), np.float64, np.eye(4)),
             "cam_global_T_ego": fill(global_T_ego, (4, 4), np.float64, np.eye(4)),
@@ -236,10 +260,13 @@ def scatter_cameras(s: int, slot: np.ndarray, *, paths: Sequence[str] | np.ndarr
 # -- columns -> records ---------------------------------------------------------------------------------------
 class RecordBuilder:
     """`SampleRecord`s from info columns. `copy=True`: every record owns writable copies (`InfoSet[i]`);
-    `copy=False`: arrays are read-only views into the columns (`load_samples`)."""
+    `copy=False`: arrays are read-only views into the columns (`load_samples`). `camera_channels`: the channel of
+    each camera slot (the rig)."""
 
-    def __init__(self, arrays: dict[str, np.ndarray], vocab: dict[str, list[str]], *, copy: bool) -> None:
+    def __init__(self, arrays: dict[str, np.ndarray], vocab: dict[str, list[str]], *, copy: bool,
+                 camera_channels: Sequence[str] = CAMERA_CHANNELS) -> None:
         self.a, self.copy = arrays, copy
+        self.channels = tuple(camera_channels)
         self.attr, self.vis = list(vocab["attribute"]), list(vocab["visibility"])
         self._strings: dict[str, list[str]] = {}
 
@@ -290,7 +317,7 @@ class RecordBuilder:
         cams = []
         for j in np.flatnonzero(a["cam_present"][i]).tolist():
             cams.append(CameraRecord(
-                channel=CAMERA_CHANNELS[j], image_path=a["cam_path"][i, j].decode("utf-8"),
+                channel=self.channels[j], image_path=a["cam_path"][i, j].decode("utf-8"),
                 timestamp=int(a["cam_timestamp"][i, j]), intrinsics=self._f(a["cam_intrinsics"][i, j]),
                 ego_T_cam=self._f(a["cam_ego_T_cam"][i, j]), global_T_ego=self._f(a["cam_global_T_ego"][i, j]),
                 width=int(a["cam_width"][i, j]), height=int(a["cam_height"][i, j]),

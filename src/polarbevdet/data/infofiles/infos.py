@@ -1,8 +1,10 @@
 """Info files: the sample records of one split in one versioned, pickle-free `.npz` (docs/info_format.md).
 
-One uncompressed `.npz` holds a JSON index (member `__index__`: format name, schema version, vocabularies,
-provenance) and columnar arrays: per sample (`S`), per camera slot (`S, 6`) and per GT box (`M`, grouped
-by sample through `box_offsets`). Strings are fixed-width UTF-8 bytes (`S<n>`) or codes into a vocabulary.
+One uncompressed `.npz` holds a JSON index (member `__index__`: format name, schema version, the rig's camera
+channels, vocabularies, provenance) and columnar arrays: per sample (`S`), per camera slot (`S, N`, N = the
+number of cameras of the rig) and per GT box (`M`, grouped by sample through `box_offsets`). Strings are
+fixed-width UTF-8 bytes (`S<n>`) or codes into a vocabulary. Schema version 2 (any rig) reads version 1 files
+as they are: they are the six nuScenes cameras of `CAMERA_CHANNELS`, with the same arrays.
 
 `load_infos` memory-maps the members in place (the members are stored, not compressed), so opening the
 28k-sample trainval split takes milliseconds, pages are read on demand and shared between data-loader
@@ -22,7 +24,8 @@ from typing import Any, Iterator, Sequence, overload
 import numpy as np
 
 from polarbevdet.data.classes import CAMERA_CHANNELS, DETECTION_CLASSES
-from polarbevdet.data.infofiles.info_columns import SCHEMA, InfoColumns, RecordBuilder, columns_from_records
+from polarbevdet.data.infofiles.info_columns import (SCHEMA, InfoColumns, RecordBuilder, columns_from_records,
+                                                    trailing_shape)
 from polarbevdet.data.infofiles.records import GTBoxes, SampleRecord
 from polarbevdet.data.nuscenes.tables import gc_paused
 from polarbevdet.errors import UserError
@@ -30,7 +33,10 @@ from polarbevdet.utils import strict_json
 from polarbevdet.utils.atomic import atomic_path
 
 INFO_FORMAT = "polarbevdet-infos"
-SCHEMA_VERSION = 1
+# 1: the six nuScenes cameras (CAMERA_CHANNELS) only; 2: any rig (`camera_channels`, `cam_*` columns (S, N, ...)).
+# Version 1 files are read as they are (the same arrays, the rig CAMERA_CHANNELS).
+SCHEMA_VERSION = 2
+READS_VERSIONS = (1, 2)
 INDEX_MEMBER = "__index__"
 
 
@@ -109,7 +115,7 @@ class InfoWriter:
         index = {
             "format": INFO_FORMAT, "schema_version": SCHEMA_VERSION, "writer": f"polarbevdet {__version__}",
             "num_samples": columns.num_samples, "num_boxes": columns.num_boxes,
-            "classes": list(DETECTION_CLASSES), "camera_channels": list(CAMERA_CHANNELS), "vocab": columns.vocab,
+            "classes": list(DETECTION_CLASSES), "camera_channels": list(columns.camera_channels), "vocab": columns.vocab,
             "meta": meta or {},
         }
         try:
@@ -178,7 +184,8 @@ class InfoSet(Sequence[SampleRecord]):
         self.index = index
         self.arrays = arrays
         self.meta: dict[str, Any] = index.get("meta", {})
-        self._builder = RecordBuilder(arrays, index["vocab"], copy=True)
+        self.camera_channels: tuple[str, ...] = tuple(index["camera_channels"])  # the rig: channel of each camera slot
+        self._builder = RecordBuilder(arrays, index["vocab"], copy=True, camera_channels=self.camera_channels)
         self._tokens: list[str] | None = None
         self._pos: dict[str, int] | None = None
 
@@ -234,11 +241,17 @@ def _check(path: Path, index: Any, arrays: dict[str, np.ndarray]) -> dict[str, A
     if not isinstance(index, dict) or index.get("format") != INFO_FORMAT:
         raise UserError(f"{path}: not a polarbevdet info file (index format {getattr(index, 'get', dict)('format')!r})")
     ver = index.get("schema_version")
-    if not isinstance(ver, int) or ver > SCHEMA_VERSION or ver < 1:
-        raise UserError(f"{path}: info schema version {ver!r}; this polarbevdet reads version {SCHEMA_VERSION} "
-                        "(re-run prepare-data, or upgrade polarbevdet for newer files)")
-    if index.get("classes") != list(DETECTION_CLASSES) or index.get("camera_channels") != list(CAMERA_CHANNELS):
-        raise UserError(f"{path}: class or camera list differs from this polarbevdet's; re-run prepare-data")
+    if type(ver) is not int or ver not in READS_VERSIONS:
+        raise UserError(f"{path}: info schema version {ver!r}; this polarbevdet reads versions "
+                        f"{', '.join(map(str, READS_VERSIONS))} (re-run prepare-data, or upgrade polarbevdet for "
+                        "newer files)")
+    if index.get("classes") != list(DETECTION_CLASSES):
+        raise UserError(f"{path}: class list differs from this polarbevdet's; re-run prepare-data")
+    rig = index.get("camera_channels")
+    if (not isinstance(rig, list) or not all(isinstance(c, str) and c for c in rig) or len(set(rig)) != len(rig)
+            or (ver == 1 and rig != list(CAMERA_CHANNELS))):
+        raise UserError(f"{path}: camera_channels {rig!r} is not a list of distinct channel names"
+                        f"{' (version 1: the six nuScenes cameras)' if ver == 1 else ''}; re-run prepare-data")
     try:
         s, m = int(index["num_samples"]), int(index["num_boxes"])
         for key in ("attribute", "visibility"):
@@ -252,10 +265,10 @@ def _check(path: Path, index: Any, arrays: dict[str, np.ndarray]) -> dict[str, A
         if arr is None:
             raise UserError(f"{path}: info file has no array {name!r}; re-run prepare-data")
         dtype_ok = arr.dtype.kind == "S" if kind == "S" else arr.dtype == np.dtype(kind)
-        ok = arr.shape == (lead[axis], *tail) and dtype_ok
-        if not ok:
+        shape = (lead[axis], *trailing_shape(tail, len(rig)))
+        if not (arr.shape == shape and dtype_ok):
             raise UserError(f"{path}: array {name!r} has shape {arr.shape} dtype {arr.dtype}; expected "
-                            f"{(lead[axis], *tail)} {kind}")
+                            f"{shape} {kind}")
     off = np.asarray(arrays["box_offsets"])
     if s >= 0 and (off[0] != 0 or off[-1] != m or np.any(np.diff(off) < 0)):
         raise UserError(f"{path}: box_offsets are not a non-decreasing 0..{m} partition")

@@ -71,16 +71,23 @@ def prepare_data(
     split_file: str | os.PathLike | None = None,
     tables_only: bool = False,
     reference: bool = False,
+    cameras: Sequence[str] | str | None = None,
 ) -> dict[str, Any]:
     """Write the info file of each split and `summary.json` to `out`; return the summary.
 
     `splits`: names (list or comma-separated); `split_file`: a JSON `{"name": [scene names]}`; neither ->
-    the splits of `<version>/splits.json`, else the official ones of the version. `tables_only` skips the
+    the splits of `<version>/splits.json`, else the official ones of the version. `cameras`: the rig, the camera
+    channels of the info files in slot order (list or comma-separated; default every camera channel of table
+    sensor, the nuScenes six in `CAMERA_CHANNELS` order: `selection.camera_rig`). `tables_only` skips the
     sensor-file check (GT, poses and calibration only; cameras may then be absent from the tables). `reference`:
     read every table through the reference path (`data.nuscenes`: the dict tables, one process) instead of the
     fast text-level readers (`data.nuscenes.fast`); the files are byte-identical either way (tested).
     """
     folder = OutputFolder(out, command="prepare-data", inputs=[p for p in (dataroot, split_file) if p is not None])
+    if isinstance(cameras, str):
+        cameras = [c.strip() for c in cameras.split(",")]
+    if cameras is not None and any(not c for c in cameras):
+        raise UserError(f"--cameras {','.join(cameras)!r}: expected comma-separated camera channel names")
     tables = NuScenesTables(dataroot, version)
     # The GT columns of the largest table come from a forked child (or in-process) while the parent reads
     # the other tables; None -> the general path reads sample_annotation itself (and names any problem). The
@@ -105,7 +112,8 @@ def prepare_data(
     try:
         with gc_paused(), ProgressSteps(total=4 + len(split_scenes), description="building samples (stages)") as bar:
             base = sample_arrays(tables, union, check_files=not tables_only, bar=bar,
-                                 fast=fast.key_frames if fast else None)
+                                 fast=fast.key_frames if fast else None, cameras=cameras)
+            rig = base.camera_channels
             tables.release("sample_data", "ego_pose")  # the largest tables: their memory serves what follows
             fast = None
             parts = {}
@@ -128,7 +136,7 @@ def prepare_data(
                     splits_ = {}
                     for name, (tokens, key_pose) in keys.items():  # columns written while the next are computed
                         box_arrays, vocab = gt_arrays(tables, tokens, key_pose, columns, sink=writers[name].add)
-                        splits_[name] = InfoColumns(box_arrays, vocab)  # the summary's columns (gt_arrays)
+                        splits_[name] = InfoColumns(box_arrays, vocab, rig)  # the summary's columns (gt_arrays)
                     del columns
                     for name, split in splits_.items():
                         meta = {"split": name, "version": version, "dataroot": dataroot_abs,

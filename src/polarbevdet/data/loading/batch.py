@@ -45,6 +45,7 @@ class Batch:
     sequence_start: torch.Tensor | None = None  # B bool  first frame of a temporal sequence (memory reset)
     sample_tokens: list[str] = field(default_factory=list)  # B
     scene_tokens: list[str] = field(default_factory=list)  # B
+    camera_channels: tuple[str, ...] = ()  # N  the rig: the channel of each camera slot (() = not known)
 
     def to(self, device: torch.device | str) -> "Batch":
         move = lambda t: None if t is None else t.to(device)  # noqa: E731

@@ -3,7 +3,7 @@
 `DetectionDataset(samples, dataroot=..., cfg=..., train=...)[key]` is a `DetectionItem`; `collate(items)` stacks
 items into a `polarbevdet.data.loading.batch.Batch`. Per sample (docs/conventions.md for the frames):
 1. keyego_T_cam of every camera (its own ego pose at its own timestamp, then the key frame's ego);
-2. origin shift c = mean xy of the six camera positions (`data.align_camera_center`, facts §9.1) and a
+2. origin shift c = mean xy of the N camera positions (`data.align_camera_center`, facts §9.1) and a
    BDA draw (train only) -> bev_T_ego = BDA · T(-c), bev_T_cam = bev_T_ego · keyego_T_cam,
    ego_T_bev = bev_T_ego⁻¹ (BDA scales and mirrors, so this is a general inverse);
 3. per camera an image augmentation draw (train) or the test-time resize + bottom crop -> post_T_img and
@@ -45,7 +45,6 @@ from polarbevdet.data.loading.augment import (
     warp_image,
 )
 from polarbevdet.data.loading.batch import Batch, CameraGeometry
-from polarbevdet.data.classes import CAMERA_CHANNELS
 from polarbevdet.data.loading.decoded_cache import DecodedCache
 from polarbevdet.data.loading.depth_target import depth_map, lidar_to_camera
 from polarbevdet.data.infofiles.records import SampleRecord
@@ -77,6 +76,7 @@ class DetectionItem:
     sequence_start: bool  # first frame of a temporal sequence
     sample_token: str
     scene_token: str
+    camera_channels: tuple[str, ...] = ()  # N  the rig
 
 
 def depth_target_range(cfg) -> tuple[float, float]:
@@ -154,21 +154,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         self.seed = int(seed)
         self.with_depth = self.train if with_depth is None else bool(with_depth)
         self.epoch = 0
-        present = getattr(self.samples, "arrays", {}).get("cam_present")
-        if present is not None:  # column-wise: an info file's cameras are in CAMERA_CHANNELS order by construction
-            missing = np.flatnonzero(~np.asarray(present).all(axis=1))
-            if len(missing):
-                self._check_cameras(self.samples[int(missing[0])])
-        else:
-            for rec in self.samples:
-                self._check_cameras(rec)
-
-    @staticmethod
-    def _check_cameras(rec: SampleRecord) -> None:
-        got = tuple(c.channel for c in rec.cameras)
-        if got != CAMERA_CHANNELS:
-            raise UserError(f"sample {rec.token}: cameras {', '.join(got) or 'none'}; the detector needs "
-                            f"all of {', '.join(CAMERA_CHANNELS)} in that order")
+        self.camera_channels = dataset_rig(self.samples)  # N  every sample has these cameras, in this order
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -235,6 +221,7 @@ class DetectionDataset(torch.utils.data.Dataset):
             sequence_start=bool(key.sequence_start),
             sample_token=rec.token,
             scene_token=rec.scene_token,
+            camera_channels=self.camera_channels,
         )
 
     def _read_image(self, path: Path, cam) -> np.ndarray:
@@ -263,6 +250,34 @@ class DetectionDataset(torch.utils.data.Dataset):
                 for cam, post, aug in zip(rec.cameras, posts, augs)]
 
 
+def _cameras_error(rec: SampleRecord, rig: Sequence[str]) -> UserError:
+    got = tuple(c.channel for c in rec.cameras)
+    return UserError(f"sample {rec.token}: cameras {', '.join(got) or 'none'}; the detector needs all of "
+                     f"{', '.join(rig)} in that order (the dataset's rig)")
+
+
+def dataset_rig(samples: Sequence[SampleRecord]) -> tuple[str, ...]:
+    """The cameras every sample must have, in slot order: an info file's rig (`InfoSet.camera_channels`, checked
+    column-wise on `cam_present`), else the cameras of the first record (every record must have the same). A
+    sample that lacks one, or a rig without cameras, is a one-line `UserError`."""
+    rig = getattr(samples, "camera_channels", None)
+    present = getattr(samples, "arrays", {}).get("cam_present")
+    if rig is not None and present is not None:  # an info file: its slots are the rig by construction
+        rig = tuple(rig)
+        missing = np.flatnonzero(~np.asarray(present).all(axis=1))
+        if len(missing):
+            raise _cameras_error(samples[int(missing[0])], rig)
+    else:
+        rig = tuple(c.channel for c in samples[0].cameras) if len(samples) else ()
+        for rec in samples:
+            if tuple(c.channel for c in rec.cameras) != rig:
+                raise _cameras_error(rec, rig)
+    if len(samples) and not rig:
+        raise UserError(f"sample {samples[0].token}: no camera; the detector needs images (prepare-data without "
+                        "--tables-only, on a dataroot with cameras)")
+    return rig
+
+
 def collate(items: Sequence[DetectionItem]) -> Batch:
     """Stack items into a `Batch` (GT stays a per-sample list; depth targets only if every item has them)."""
     if not items:
@@ -287,4 +302,5 @@ def collate(items: Sequence[DetectionItem]) -> Batch:
         sequence_start=torch.tensor([it.sequence_start for it in items], dtype=torch.bool),  # B
         sample_tokens=[it.sample_token for it in items],
         scene_tokens=[it.scene_token for it in items],
+        camera_channels=items[0].camera_channels,
     )

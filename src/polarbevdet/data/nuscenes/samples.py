@@ -1,7 +1,8 @@
 """nuScenes tables -> one `SampleRecord` per key frame (self-contained; no nuscenes-devkit at run time).
 
 For each key-frame sample of the chosen scenes (sample-table order):
-- the key-frame `sample_data` of LIDAR_TOP and of the 6 cameras (`selection.KeyFrames`: the devkit's
+- the key-frame `sample_data` of LIDAR_TOP and of the rig's N cameras (`selection.camera_rig`: the camera
+  channels of table sensor, or a chosen list; `selection.KeyFrames`: the devkit's
   `sample['data']`: the key-frame record of each channel; if a channel has several, the last in table order);
 - the calibration (`calibrated_sensor`: sensor -> ego, intrinsics) and the ego pose of *each* record at
   its own timestamp (`ego_pose`), as `nusc.get_sample_data` uses them;
@@ -32,11 +33,11 @@ from polarbevdet.data.nuscenes.annotations import load_annotations_flat
 
 if TYPE_CHECKING:  # the columnar fast path is optional
     from polarbevdet.data.nuscenes.fast.annotation_columns import AnnotationColumns
-from polarbevdet.data.infofiles.info_columns import (NUM_CAMERAS, CodedAnnotations, InfoColumns, RecordBuilder, bytes_array,
-                                          decode, scatter_cameras, trimmed_bytes)
+from polarbevdet.data.infofiles.info_columns import (CodedAnnotations, InfoColumns, RecordBuilder, bytes_array, decode,
+                                                    scatter_cameras, trimmed_bytes)
 from polarbevdet.data.infofiles.records import SampleRecord
-from polarbevdet.data.nuscenes.selection import (MAX_MISSING_LISTED, NUM_SLOTS, KeyFrames, RecordNames, Selection, float_rows,
-                                       reference_key_frames, select_samples)
+from polarbevdet.data.nuscenes.selection import (MAX_MISSING_LISTED, KeyFrames, RecordNames, Selection, float_rows,
+                                                 reference_key_frames, select_samples)
 from polarbevdet.data.nuscenes.tables import NuScenesTables, gc_paused
 from polarbevdet.errors import UserError
 from polarbevdet.geometry.transforms import quat_to_matrix, quat_x_axis
@@ -151,20 +152,22 @@ def load_samples(
     check_files: bool = True,
     tables: NuScenesTables | None = None,
     annotations: "AnnotationColumns | Callable[[], AnnotationColumns | None] | None" = None,
+    cameras: Sequence[str] | None = None,
 ) -> list[SampleRecord]:
     """Key-frame samples of the given scene names (all scenes if None), in sample-table order.
 
     The arrays of the records are read-only views into the columns of `load_sample_columns`; copy them before
-    editing in place. Every sample needs a key-frame LIDAR_TOP record; the 6 cameras are required too unless
-    `check_files=False` (evaluation-only dataroots may hold LIDAR_TOP alone), in which case a record lists the
-    cameras present, in CAMERA_CHANNELS order. With `check_files`, sensor files the tables name but the disk
-    lacks are a `UserError` listing the first few. `tables` reuses already parsed tables; `annotations`: the
-    `annotation_columns` of these tables (or a function returning them or None, called when the GT is needed),
-    so that table `sample_annotation` is not read here.
+    editing in place. Every sample needs a key-frame LIDAR_TOP record; the rig's cameras (`cameras`, default
+    every camera channel of table sensor: `selection.camera_rig`) are required too unless `check_files=False`
+    (evaluation-only dataroots may hold LIDAR_TOP alone), in which case a record lists the cameras present, in
+    the rig's order. With `check_files`, sensor files the tables name but the disk lacks are a `UserError`
+    listing the first few. `tables` reuses already parsed tables; `annotations`: the `annotation_columns` of
+    these tables (or a function returning them or None, called when the GT is needed), so that table
+    `sample_annotation` is not read here.
     """
     cols = load_sample_columns(dataroot, version, scenes=scenes, check_files=check_files, tables=tables,
-                               annotations=annotations)
-    return RecordBuilder(cols.arrays, cols.vocab, copy=False).all()
+                               annotations=annotations, cameras=cameras)
+    return RecordBuilder(cols.arrays, cols.vocab, copy=False, camera_channels=cols.camera_channels).all()
 
 
 def load_sample_columns(
@@ -175,17 +178,18 @@ def load_sample_columns(
     check_files: bool = True,
     tables: NuScenesTables | None = None,
     annotations: "AnnotationColumns | Callable[[], AnnotationColumns | None] | None" = None,
+    cameras: Sequence[str] | None = None,
 ) -> InfoColumns:
     """The samples of `load_samples` as info columns (docs/info_format.md), without building any record."""
     with gc_paused(), ProgressSteps(total=5, description="building samples (stages)") as bar:
         # millions of acyclic records: the cyclic collector would only rescan them
         if tables is None:
             tables = NuScenesTables(dataroot, version)
-        base = sample_arrays(tables, scenes, check_files=check_files, bar=bar)
+        base = sample_arrays(tables, scenes, check_files=check_files, bar=bar, cameras=cameras)
         columns = annotations() if callable(annotations) else annotations
         box_arrays, vocab = gt_arrays(tables, base.tokens, base.key_pose, columns)
         bar.advance()
-        return InfoColumns({**base.arrays, **box_arrays}, vocab)
+        return InfoColumns({**base.arrays, **box_arrays}, vocab, base.camera_channels)
 
 
 @dataclass
@@ -196,22 +200,29 @@ class SampleArrays:
     tokens: list[str]  # S sample tokens, sample-table order
     scene_names: list[str]  # S
     key_pose: np.ndarray  # S, 4, 4  global_T_ego of each sample's LIDAR_TOP record
+    camera_channels: tuple[str, ...]  # N  the rig: the channel of each camera slot
 
     def subset(self, rows: Sequence[int]) -> "SampleArrays":
         idx = np.asarray(rows, dtype=np.int64)
         return SampleArrays({k: v[idx] for k, v in self.arrays.items()}, [self.tokens[i] for i in rows],
-                            [self.scene_names[i] for i in rows], self.key_pose[idx])
+                            [self.scene_names[i] for i in rows], self.key_pose[idx], self.camera_channels)
 
 
 def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check_files: bool,
                   bar: ProgressSteps | None = None,
-                  fast: "Callable[[NuScenesTables, Selection, bool], KeyFrames | None] | None" = None) -> SampleArrays:
-    """The per-sample columns of the key frames of `scenes` (all if None), sample-table order (4 `bar` steps).
+                  fast: "Callable[[NuScenesTables, Selection, bool], KeyFrames | None] | None" = None,
+                  cameras: Sequence[str] | None = None) -> SampleArrays:
+    """The per-sample columns of the key frames of `scenes` (all if None), sample-table order (4 `bar` steps),
+    for the rig `selection.camera_rig(tables, cameras)`.
     Only tables sample, scene, sensor, calibrated_sensor, sample_data and ego_pose are read. `fast`: the key
     frames from columns (`key_frames.KeyFrameTables.key_frames`; None from it: the dict tables decide)."""
     bar = bar or ProgressSteps(total=0)  # not entered: advancing it does nothing
     root = tables.dataroot
-    sel = select_samples(tables, scenes)
+    sel = select_samples(tables, scenes, cameras)
+    num_slots, num_cameras = sel.num_slots, len(sel.camera_channels)
+    if check_files and not num_cameras:
+        raise UserError(f"table sensor of {tables.table_dir} has no camera (modality 'camera' with a "
+                        f"calibrated_sensor record); --tables-only prepares GT, poses and calibration without images")
     bar.advance()
     n = len(sel.sample_recs)
     kf = fast(tables, sel, check_files) if fast is not None else None
@@ -231,7 +242,7 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
     names = kf.filenames
     intr_u = np.zeros((len(cs_uniq), 3, 3))
     slots_a = kf.slots
-    cam_u = np.unique(cs_of_a[slots_a % NUM_SLOTS != 0]).tolist()
+    cam_u = np.unique(cs_of_a[slots_a % num_slots != 0]).tolist()
     if cam_u:
         ks = [cs_uniq[i].get("camera_intrinsic") for i in cam_u]
         try:
@@ -254,11 +265,11 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
     bar.advance()
 
     # Key-frame ego pose per sample = that of its LIDAR_TOP record (the first of each row).
-    starts = np.searchsorted(slots_a // NUM_SLOTS, np.arange(n + 1))
+    starts = np.searchsorted(slots_a // num_slots, np.arange(n + 1))
     key_pose = global_T_ego[starts[:-1]] if n else np.zeros((0, 4, 4))
     tokens = [r["token"] for r in sel.sample_recs]
     k0 = starts[:-1]  # the LIDAR_TOP record of each sample
-    cam_k = np.flatnonzero(slots_a % NUM_SLOTS != 0)
+    cam_k = np.flatnonzero(slots_a % num_slots != 0)
     sd_tok = kf.tokens
     recs = sel.sample_recs
     arrays: dict[str, np.ndarray] = {
@@ -270,11 +281,11 @@ def sample_arrays(tables: NuScenesTables, scenes: Sequence[str] | None, *, check
         "lidar_sd_token": trimmed_bytes(sd_tok[k0]),
         "ego_T_lidar": ego_T_sensor_u[cs_of_a[k0]].reshape(n, 4, 4), "global_T_ego": key_pose.reshape(n, 4, 4),
         **scatter_cameras(
-            n, (slots_a[cam_k] // NUM_SLOTS) * NUM_CAMERAS + slots_a[cam_k] % NUM_SLOTS - 1,
+            n, (slots_a[cam_k] // num_slots) * num_cameras + slots_a[cam_k] % num_slots - 1, cameras=num_cameras,
             paths=names[cam_k], sd_tokens=sd_tok[cam_k], timestamps=kf.timestamps[cam_k],
             intrinsics=intr_u[cs_of_a[cam_k]], ego_T_cam=ego_T_sensor_u[cs_of_a[cam_k]],
             global_T_ego=global_T_ego[cam_k], width=kf.widths[cam_k].astype(np.int32),
             height=kf.heights[cam_k].astype(np.int32)),
     }
     bar.advance()
-    return SampleArrays(arrays, tokens, list(sel.scene_names), key_pose.reshape(n, 4, 4))
+    return SampleArrays(arrays, tokens, list(sel.scene_names), key_pose.reshape(n, 4, 4), sel.camera_channels)

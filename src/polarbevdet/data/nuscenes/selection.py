@@ -1,11 +1,14 @@
 """Which records make each key-frame sample: the samples of the chosen scenes and their key-frame sample_data.
 
-`select_samples` picks the samples of the chosen scenes (sample-table order) and knows each calibrated sensor's
-slot; `KeyFrames` holds, for every selected sample and sensor slot (LIDAR_TOP and the 6 cameras), the key-frame
-sample_data record (the devkit's `sample['data']`: if a channel has several, the last in table order) with its
-calibration row and the ego pose at its own timestamp, as columns. `reference_key_frames` builds them from the dict
-tables with a one-line error for every malformed record (the reference); `key_frames.KeyFrameTables.key_frames` is
-the fast path, which equals it or declines. `samples.sample_arrays` turns them into the info columns.
+`camera_rig` names the cameras of a dataroot in slot order (table sensor, modality camera: the nuScenes six in
+`CAMERA_CHANNELS` order, the authors' order; other channels after them in table order), or checks an explicit
+list (`prepare-data --cameras`). `select_samples` picks the samples of the chosen scenes (sample-table order)
+and knows each calibrated sensor's slot (slot 0 = LIDAR_TOP, slots 1..N = the rig's cameras); `KeyFrames` holds,
+for every selected sample and sensor slot, the key-frame sample_data record (the devkit's `sample['data']`: if a
+channel has several, the last in table order) with its calibration row and the ego pose at its own timestamp,
+as columns. `reference_key_frames` builds them from the dict tables with a one-line error for every malformed
+record (the reference); `key_frames.KeyFrameTables.key_frames` is the fast path, which equals it or declines.
+`samples.sample_arrays` turns them into the info columns.
 """
 
 from __future__ import annotations
@@ -22,9 +25,6 @@ from polarbevdet.data.infofiles.info_columns import bytes_array
 from polarbevdet.data.nuscenes.tables import NuScenesTables, all_plain_relative, check_relative_name
 from polarbevdet.errors import UserError
 
-SENSOR_SLOTS: tuple[str, ...] = (LIDAR_CHANNEL, *CAMERA_CHANNELS)  # slot 0 = lidar, 1..6 = cameras
-_SLOT = {ch: i for i, ch in enumerate(SENSOR_SLOTS)}
-NUM_SLOTS = len(SENSOR_SLOTS)
 MAX_MISSING_LISTED = 5
 
 
@@ -52,6 +52,41 @@ def float_rows(values: list[Any], width: int, what: list[str], field: str) -> np
     raise UserError(f"field '{field}': expected {width} finite numbers")  # pragma: no cover
 
 
+def default_camera_order(channels: Sequence[str]) -> tuple[str, ...]:
+    """Slot order of a rig's camera channels (given in table order): the nuScenes cameras first, in
+    `CAMERA_CHANNELS` order (the authors' order, so a nuScenes rig gives exactly the six slots it always had),
+    then any other channel in the order given."""
+    names = list(dict.fromkeys(channels))
+    return tuple([c for c in CAMERA_CHANNELS if c in names] + [c for c in names if c not in CAMERA_CHANNELS])
+
+
+def camera_rig(tables: NuScenesTables, cameras: Sequence[str] | None = None) -> tuple[str, ...]:
+    """The camera channels of the dataroot in slot order: the channels of table sensor with modality "camera"
+    that a calibrated_sensor record names (`default_camera_order`), or `cameras` (that order, each one such a
+    channel; the others are then ignored, as radars are)."""
+    for name in ("sensor", "calibrated_sensor"):
+        tables.index(name)  # every record a dict with a unique token
+    channel = {s["token"]: tables.field("sensor", s, "channel") for s in tables.table("sensor")}
+    used = {tables.field("calibrated_sensor", c, "sensor_token") for c in tables.table("calibrated_sensor")}
+    found = [channel[s["token"]] for s in tables.table("sensor")
+             if s["token"] in used and tables.field("sensor", s, "modality") == "camera"
+             and type(channel[s["token"]]) is str]
+    if cameras is None:
+        return default_camera_order(found)
+    cameras = list(cameras)
+    available = ", ".join(default_camera_order(found)) or "none"
+    if not cameras:
+        raise UserError(f"camera list is empty: name at least one camera of {tables.table_dir} ({available})")
+    for ch in cameras:
+        if ch not in found:
+            raise UserError(f"camera {ch!r} is not a camera channel of table sensor in {tables.table_dir} "
+                            f"(its cameras: {available})")
+    repeated = [ch for i, ch in enumerate(cameras) if ch in cameras[:i]]
+    if repeated:
+        raise UserError(f"camera list names {repeated[0]!r} twice")
+    return tuple(cameras)
+
+
 @dataclass
 class Selection:
     """The samples of the chosen scenes, and what picking their key frames needs."""
@@ -61,9 +96,23 @@ class Selection:
     row_of: dict[str, int]  # sample token -> row among sample_recs
     sample_index: dict[str, int]  # every sample token -> its position in table sample
     cs_slot: dict[str, int | None]  # calibrated_sensor token -> slot (None: radar and other channels)
+    camera_channels: tuple[str, ...] = CAMERA_CHANNELS  # the rig: the cameras of slots 1..N
+
+    @property
+    def slot_names(self) -> tuple[str, ...]:
+        """Slot 0 = LIDAR_TOP, slots 1..N = the rig's cameras."""
+        return (LIDAR_CHANNEL, *self.camera_channels)
+
+    @property
+    def num_slots(self) -> int:
+        return 1 + len(self.camera_channels)
 
 
-def select_samples(tables: NuScenesTables, scenes: Sequence[str] | None) -> Selection:
+def select_samples(tables: NuScenesTables, scenes: Sequence[str] | None,
+                   cameras: Sequence[str] | None = None) -> Selection:
+    """The samples of `scenes` (all if None) and the slots of the rig (`camera_rig(tables, cameras)`)."""
+    rig = camera_rig(tables, cameras)
+    slot_of = {ch: i for i, ch in enumerate((LIDAR_CHANNEL, *rig))}
     for name in ("scene", "sample", "sensor", "calibrated_sensor"):
         tables.index(name)  # every record a dict with a unique token (free when prepare-data indexed them)
     scene_tab = tables.table("scene")
@@ -105,18 +154,18 @@ def select_samples(tables: NuScenesTables, scenes: Sequence[str] | None) -> Sele
         if type(st) is not str or st not in sensor_channel:
             tables.follow("calibrated_sensor", cs, "sensor_token", "sensor")
         channel = sensor_channel[st]
-        cs_slot[cs["token"]] = _SLOT.get(channel) if type(channel) is str else None
+        cs_slot[cs["token"]] = slot_of.get(channel) if type(channel) is str else None
 
     row_of = {rec["token"]: i for i, rec in enumerate(sample_recs)}
-    return Selection(sample_recs, scene_names, row_of, sample_index, cs_slot)
+    return Selection(sample_recs, scene_names, row_of, sample_index, cs_slot, rig)
 
 
 def _picked(tables: NuScenesTables, sel: Selection) -> list[dict | None]:
-    """The S * 7 key-frame sample_data records of the selected samples (slot order of SENSOR_SLOTS)."""
+    """The S * (1 + N) key-frame sample_data records of the selected samples (slot order of `sel.slot_names`)."""
     for name in ("sample_data", "ego_pose"):
         tables.index(name)  # every record a dict with a unique token
-    row_of, sample_index, cs_slot = sel.row_of, sel.sample_index, sel.cs_slot
-    picked: list[dict | None] = [None] * (len(sel.sample_recs) * NUM_SLOTS)
+    row_of, sample_index, cs_slot, num_slots = sel.row_of, sel.sample_index, sel.cs_slot, sel.num_slots
+    picked: list[dict | None] = [None] * (len(sel.sample_recs) * num_slots)
     for sd in tables.table("sample_data"):
         try:
             if not sd["is_key_frame"]:
@@ -139,7 +188,7 @@ def _picked(tables: NuScenesTables, sel: Selection) -> list[dict | None]:
         if slot == -1:
             tables.follow("sample_data", sd, "calibrated_sensor_token", "calibrated_sensor")
         if slot is not None:
-            picked[row * NUM_SLOTS + slot] = sd  # last key frame of a channel wins, as in the devkit
+            picked[row * num_slots + slot] = sd  # last key frame of a channel wins, as in the devkit
     return picked
 
 
@@ -149,7 +198,7 @@ class KeyFrames:
     their calibration and the ego pose at their own timestamp, as columns; `key_frames.KeyFrameTables.key_frames`
     builds the same from the text of the tables."""
 
-    slots: np.ndarray  # K  int64  row * 7 + slot (SENSOR_SLOTS), increasing
+    slots: np.ndarray  # K  int64  row * (1 + N) + slot (`Selection.slot_names`), increasing
     tokens: np.ndarray  # K  'S' sample_data tokens
     filenames: np.ndarray  # K  'S' (UTF-8) normalised by `tables.check_relative_name`
     timestamps: np.ndarray  # K  int64 µs
@@ -167,16 +216,17 @@ def reference_key_frames(tables: NuScenesTables, sel: Selection, check_files: bo
     picked = _picked(tables, sel)
     flat: list[dict] = []
     slots: list[int] = []
+    num_slots, names = sel.num_slots, sel.slot_names
     for row, rec in enumerate(sel.sample_recs):
-        base = row * NUM_SLOTS
+        base = row * num_slots
         if picked[base] is None:
             raise UserError(f"table sample_data: sample {rec['token']} has no key-frame {LIDAR_CHANNEL} record")
-        for slot in range(NUM_SLOTS):
+        for slot in range(num_slots):
             sd = picked[base + slot]
             if sd is None:
                 if check_files:
-                    raise UserError(f"table sample_data: sample {rec['token']} has no key-frame "
-                                    f"{SENSOR_SLOTS[slot]} record (needed for images; --tables-only skips cameras)")
+                    raise UserError(f"table sample_data: sample {rec['token']} has no key-frame {names[slot]} record "
+                                    f"(needed for images; --tables-only skips cameras, --cameras chooses them)")
                 continue
             flat.append(sd)
             slots.append(base + slot)

@@ -27,7 +27,7 @@ import msgspec
 import numpy as np
 
 from polarbevdet.data.nuscenes.fast.annotation_join import KeyIndex, hex_tokens, unique_upper
-from polarbevdet.data.nuscenes.selection import NUM_SLOTS, KeyFrames, Selection
+from polarbevdet.data.nuscenes.selection import KeyFrames, Selection
 from polarbevdet.data.nuscenes.fast.table_text import TableText, chunk, chunk_bounds, hex_keys
 from polarbevdet.data.nuscenes.tables import NuScenesTables, all_plain_relative
 
@@ -186,7 +186,7 @@ class KeyFrameTables:
 
     def key_frames(self, tables: NuScenesTables, sel: Selection, check_files: bool) -> KeyFrames | None:
         """`selection.reference_key_frames(tables, sel, check_files)` from the columns, or None (module docstring)."""
-        n, sd = len(sel.sample_recs), self.sample_data
+        n, sd, num_slots = len(sel.sample_recs), self.sample_data, sel.num_slots
         sample_table = tables.table("sample")
         sample_tokens = hex_tokens([s["token"] for s in sample_table])
         cs_table = tables.table("calibrated_sensor")
@@ -204,9 +204,9 @@ class KeyFrameTables:
                            dtype=np.int64).reshape(-1)  # -1: not a key-frame sensor
         rows, slots = row_of[at], slot_of[cs_row]
         use = np.flatnonzero((rows >= 0) & (slots >= 0))
-        picked = np.full(n * NUM_SLOTS, -1, dtype=np.int64)
-        np.maximum.at(picked, rows[use] * NUM_SLOTS + slots[use], use)  # the last key frame of a channel wins
-        if n and (picked[0::NUM_SLOTS] < 0).any():
+        picked = np.full(n * num_slots, -1, dtype=np.int64)
+        np.maximum.at(picked, rows[use] * num_slots + slots[use], use)  # the last key frame of a channel wins
+        if n and (picked[0::num_slots] < 0).any():
             return None  # a sample without its LIDAR_TOP key frame: the reference names it
         if check_files and (picked < 0).any():
             return None  # a camera is missing
