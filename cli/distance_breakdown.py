@@ -50,10 +50,16 @@ def register(app: typer.Typer) -> None:
         device: Optional[str] = typer.Option(None, "--device", metavar="DEVICE",
                                              help="with --checkpoint: cpu, cuda or cuda:N."),
         out: Path = typer.Option(..., "--out", metavar="DIR", help="folder for distance_breakdown.csv and .png."),
+        eval_fov: Optional[str] = typer.Option(
+            None, "--eval-fov", metavar="LIST",
+            help="score every input only inside a field of view, as polarbev eval --eval-fov: AZ0,AZ1,RMAX "
+                 "(degrees, degrees, metres, about the ego origin) or 'grid' (the polar grid all --checkpoint "
+                 "inputs share, about its BEV origin)."),
     ) -> None:
         """AP per ego-distance interval of each input, exactly as polarbev eval --distance-bins."""
         from polarbevdet.analysis.bins import parse_bins
-        from polarbevdet.analysis.distance_breakdown import ALL, distance_breakdown_table
+        from polarbevdet.analysis.distance_breakdown import ALL, breakdown_fov, check_grid_fov, distance_breakdown_table
+        from polarbevdet.eval.fov import GRID, fov_text, parse_eval_fov
         from polarbevdet.analysis.plots import distance_figure, save_png
         from polarbevdet.analysis.report import print_breakdown, write_csv
         from polarbevdet.analysis.sources import SplitRun, plan_sources
@@ -68,6 +74,9 @@ def register(app: typer.Typer) -> None:
             raise UserError("--infos needs --checkpoint")
         plan = plan_sources(results=results or (), checkpoints=checkpoints, load=False)  # names, files present
         edges = parse_bins(bins)
+        fov_spec = parse_eval_fov(eval_fov) if eval_fov is not None else None
+        if fov_spec == GRID and not checkpoints:
+            check_grid_fov(())  # the one-line error: results files have no grid
         root = dataroot if dataroot is not None else default_dataroot()
         folder = OutputFolder(out, command="distance-breakdown",  # validates --out before anything is read
                               inputs=[root, *plan.input_paths, *([infos] if infos else [])])
@@ -78,16 +87,29 @@ def register(app: typer.Typer) -> None:
                            batch_size=batch_size, device=device)
             run.check()  # the split's info file and the device
             plan.load_checkpoints()  # every checkpoint and its model config, before any inference
+            if fov_spec == GRID:
+                check_grid_fov(plan.checkpoints)  # one shared polar grid, before any inference
         with folder as tmp:
             sources = plan.resolve(run=run, work_dir=tmp / PREDICTIONS)
+            info_file = run.check() if run is not None and fov_spec == GRID else None
+            fov = breakdown_fov(fov_spec, checkpoints=plan.checkpoints, info_file=info_file)
             bd = distance_breakdown_table(sources=sources, dataroot=root, version=ver, split=split,
-                                          split_file=split_file, edges=edges)
+                                          split_file=split_file, edges=edges, fov=fov)
             write_csv(bd.table, tmp / "distance_breakdown.csv")
             save_png(distance_figure(bd.table, overall_map=bd.overall_map, all_label=ALL),
                      tmp / "distance_breakdown.png")
+            if bd.fov is not None:  # what every input was restricted to, beside the table
+                from polarbevdet.utils.atomic import write_json_atomic
+
+                write_json_atomic(tmp / "eval_fov.json", {k: v for k, v in bd.fov.items() if not k.startswith("pred_")},
+                                  indent=2)
         for w in bd.warnings:
             print(f"warning: {w}", file=sys.stderr)
         print_breakdown(bd.table, overall_map=bd.overall_map, all_label=ALL)
+        if bd.fov is not None:
+            shared = {k: v for k, v in bd.fov.items() if not k.startswith("pred_")}  # the GT counts are every input's
+            print(f"field of view: {fov_text(shared)}")
         made = f", {PREDICTIONS}/ ({len(checkpoints)} checkpoint(s))" if checkpoints else ""
+        made = (", eval_fov.json" if bd.fov is not None else "") + made
         print(f"evaluated {len(sources)} input(s) on {bd.n_samples} samples of split {split!r} ({ver}); "
               f"wrote distance_breakdown.csv, distance_breakdown.png{made} to {out}")

@@ -72,6 +72,12 @@ def register(app: typer.Typer) -> None:
                                                          "(docs/analysis.md)."),
         device: Optional[str] = typer.Option(None, "--device", metavar="DEVICE", help="with --checkpoint: cpu, "
                                                                                       "cuda or cuda:N."),
+        eval_fov: Optional[str] = typer.Option(
+            None, "--eval-fov", metavar="LIST",
+            help="score only GT and predictions inside a field of view of the key ego frame: AZ0,AZ1,RMAX "
+                 "(azimuth [AZ0, AZ1) in degrees, 0 ahead, counter-clockwise; radius < RMAX m about the ego "
+                 "origin), or 'grid' with --checkpoint / --onnx: the model's polar grid (its azimuth range and "
+                 "radii about its BEV origin). Stated in the report (docs/metric.md)."),
     ) -> None:
         """Evaluate detections on a nuScenes split: NDS, mAP, mATE/mASE/mAOE/mAVE/mAAE, per-class AP."""
         from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
@@ -86,7 +92,12 @@ def register(app: typer.Typer) -> None:
 
         from polarbevdet.inference.revolve_options import check_revolve_options
 
+        from polarbevdet.eval.fov import GRID, parse_eval_fov
+
         step, mode = check_revolve_options(revolve=revolve, step=revolve_step, mode=revolve_mode)
+        fov = parse_eval_fov(eval_fov) if eval_fov is not None else None
+        if fov is not None and format_only:
+            raise UserError("--eval-fov restricts the metric; --format-only runs none (drop one of them)")
         sources = [flag for flag, given in (("--results", results), ("--checkpoint", checkpoint), ("--onnx", onnx))
                    if given is not None]
         if len(sources) > 1:
@@ -101,7 +112,7 @@ def register(app: typer.Typer) -> None:
                                     "export; it runs in ONNX Runtime on the CPU)")
             run_onnx_eval(onnx=onnx, infos=infos, dataroot=dataroot, version=version, split=split,
                           split_file=split_file, out=out, distance_bins=distance_bins, config=config,
-                          format_only=format_only)
+                          format_only=format_only, eval_fov=fov)
             return
         if checkpoint is not None:
             from polarbevdet_cli.evaluate_checkpoint import run_checkpoint_eval
@@ -109,7 +120,8 @@ def register(app: typer.Typer) -> None:
             run_checkpoint_eval(checkpoint=checkpoint, infos=infos, dataroot=dataroot, version=version, split=split,
                                 split_file=split_file, out=out, distance_bins=distance_bins, config=config,
                                 batch_size=4 if batch_size is None else batch_size, format_only=format_only,
-                                use_ema=not no_ema, revolve_step=step, revolve_mode=mode, device=device)
+                                use_ema=not no_ema, revolve_step=step, revolve_mode=mode, device=device,
+                                eval_fov=fov)
             return
         if results is None:
             raise UserError("--results, --checkpoint or --onnx: give the nuScenes results JSON to evaluate, a "
@@ -118,6 +130,9 @@ def register(app: typer.Typer) -> None:
                            ("--revolve", revolve), ("--batch-size", batch_size is not None)):
             if used:
                 raise UserError(f"{flag} needs --checkpoint")
+        if fov == GRID:
+            raise UserError("--eval-fov grid needs --checkpoint or --onnx (a results file has no grid); give the "
+                            "field of view as AZ0,AZ1,RMAX (degrees, degrees, metres)")
         res = input_file(results, option="--results", what="results file")
         from polarbevdet.eval.results import check_results_file_kind
 
@@ -131,7 +146,7 @@ def register(app: typer.Typer) -> None:
         hint = f"the default dataroot {root} ({ver})" if dataroot is None else None
         try:
             result = evaluate_results(results_path=res, dataroot=root, version=ver, split=split, split_file=sf,
-                                      cfg=cfg, distance_bins=bins, foreign_hint=hint)
+                                      cfg=cfg, distance_bins=bins, foreign_hint=hint, fov=fov)
         except ResultsValidationError as exc:
             for line in exc.lines():
                 print(f"error: {line}", file=sys.stderr)

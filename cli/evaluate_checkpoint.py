@@ -14,7 +14,8 @@ from polarbevdet.errors import UserError
 def run_checkpoint_eval(*, checkpoint: str, infos: str | None, dataroot: str | None, version: str | None,
                         split: str, split_file: str | None, out: str, distance_bins: str | None,
                         config: str | None, batch_size: int, format_only: bool, use_ema: bool, revolve_step: int,
-                        device: str | None, revolve_mode: str = "rig") -> None:
+                        device: str | None, revolve_mode: str = "rig", eval_fov=None) -> None:
+    """`eval_fov`: None, a `FieldOfView` or `eval.fov.GRID` (the checkpoint's grid, checked here before inference)."""
     from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
     from polarbevdet.checkpoint import resolve_checkpoint
     from polarbevdet.utils.device import resolve_device
@@ -42,11 +43,16 @@ def run_checkpoint_eval(*, checkpoint: str, infos: str | None, dataroot: str | N
         import sys
 
         print(f"warning: --checkpoint {ckpt_path}: {ckpt.skipped_note()}", file=sys.stderr)
+    if eval_fov is not None:
+        from polarbevdet.eval.fov import GRID, grid_fov
+
+        if eval_fov == GRID:  # a Cartesian checkpoint: one line now, not after the inference
+            grid_fov(ckpt.model_config().grid.build(), source=f"the grid of checkpoint {ckpt_path}")
     with folder as tmp:
         ev = evaluate_checkpoint(checkpoint=ckpt, infos=infos, dataroot=root, version=ver, split=split,
                                  split_file=sf, out_dir=tmp, batch_size=batch_size, device=device, use_ema=use_ema,
                                  format_only=format_only, distance_bins=bins, detection_cfg=cfg,
-                                 revolve_step=revolve_step, revolve_mode=revolve_mode)
+                                 revolve_step=revolve_step, revolve_mode=revolve_mode, eval_fov=eval_fov)
         names = [RESULTS_NAME]
         if ev.result is not None:
             names += [p.name for p in write_report(ev.result, tmp)]

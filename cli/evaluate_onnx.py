@@ -14,7 +14,7 @@ from polarbevdet.errors import UserError
 
 def run_onnx_eval(*, onnx: str, infos: str | None, dataroot: str | None, version: str | None, split: str,
                   split_file: str | None, out: str, distance_bins: str | None, config: str | None,
-                  format_only: bool) -> None:
+                  format_only: bool, eval_fov=None) -> None:
     from polarbevdet.data.nuscenes.dataroot import resolve_dataroot
     from polarbevdet.deploy.extra import require
     from polarbevdet.deploy.predict_onnx import evaluate_onnx
@@ -35,6 +35,11 @@ def run_onnx_eval(*, onnx: str, infos: str | None, dataroot: str | None, version
     if not onnx_path.exists():
         raise UserError(f"--onnx {onnx}: not found")
     spec = read_spec(onnx_path)  # a wrong file or folder: one line, before anything is written
+    if eval_fov is not None:
+        from polarbevdet.eval.fov import GRID, grid_fov
+
+        if eval_fov == GRID:  # a Cartesian export: one line now, not after the inference
+            grid_fov(spec.grid(), source=f"the grid of {spec.model_path}")
     sf = input_file(split_file, option="--split-file", what="split file") if split_file is not None else None
     cfg_file = input_file(config, option="--config", what="config file") if config is not None else None
     folder = OutputFolder(out, command="eval", inputs=[p for p in (sf, cfg_file, spec.model_path, spec.path)
@@ -45,7 +50,8 @@ def run_onnx_eval(*, onnx: str, infos: str | None, dataroot: str | None, version
     locate_info_file(infos, split, dataroot=root, version=ver, split_file=sf)
     with folder as tmp:
         ev = evaluate_onnx(onnx=spec.model_path, infos=infos, dataroot=root, version=ver, split=split, split_file=sf,
-                           out_dir=tmp, format_only=format_only, distance_bins=bins, detection_cfg=cfg)
+                           out_dir=tmp, format_only=format_only, distance_bins=bins, detection_cfg=cfg,
+                           eval_fov=eval_fov)
         names = ["results_nusc.json"]
         if ev.result is not None:
             names += [p.name for p in write_report(ev.result, tmp)]

@@ -23,7 +23,9 @@ def register(app: typer.Typer) -> None:
         grid: Optional[List[str]] = typer.Option(
             None, "--grid", metavar="SPEC",
             help="grid spec (repeatable): polar:NTxNR:RMIN-RMAX (azimuth x radius bins over RMIN-RMAX m, or "
-                 "polar:NTxNR:RMAX from 0), cartesian:NXxNY:H (the square ±H m) or cartesian:NXxNY:X0,X1,Y0,Y1. "
+                 "polar:NTxNR:RMAX from 0; polar:NTxNR:RMIN-RMAX:AZ0,AZ1 over the azimuths AZ0-AZ1 degrees only, "
+                 "e.g. polar:256x96:0-75:-115.2,115.2), cartesian:NXxNY:H (the square ±H m) or "
+                 "cartesian:NXxNY:X0,X1,Y0,Y1. "
                  "Default (no --preset/--grid): the paper's cartesian:128x128:51.2 and polar:256x64:0-51.2."),
         bins: str = typer.Option(DEFAULT_BINS, "--bins", metavar="LIST",
                                  help="distance-interval edges in metres, strictly increasing and finite."),

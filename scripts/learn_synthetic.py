@@ -2,7 +2,7 @@
 
     python scripts/learn_synthetic.py --work /tmp/learn [--minutes 30] [--variants tiny-polar,tiny-cartesian]
         [--train-scenes 40] [--heldout-scenes 8] [--samples-per-scene 20] [--revolve] [--throughput]
-        [--steps N [--checkpoints 4]] [--threads N]
+        [--steps N [--checkpoints 4]] [--threads N] [--rig nuscenes|waymo5|front3|FILE.json] [--eval-fov]
     python scripts/learn_synthetic.py --work /tmp/all --combine /tmp/run-a /tmp/run-b   # one report of both
 
 1. `make-synthetic` writes a training world (seed 11) and a held-out world (seed 22), each prepared into an
@@ -18,7 +18,9 @@
    --train-check it is also scored on 4 of its own training scenes (under- vs over-fitting).
 4. --throughput: the engine's samples/s beside (a) a pure compute step on one fixed batch and (b) a plain
    loop with torch defaults (DataLoader without workers, default threads) on the same preset, same run.
-5. --revolve: each variant's drop from the original to the revolved view (paper Tab. revolve: polar −0.4
+5. --rig: both worlds on that camera rig (make-synthetic --rig); --eval-fov scores within each model's grid
+   (`eval --eval-fov grid`: a partial-azimuth grid such as tiny-waymo-polar's is scored on what it can see).
+6. --revolve: each variant's drop from the original to the revolved view (paper Tab. revolve: polar −0.4
    NDS, Cartesian −2.4 NDS).
 Writes --work/report/{learn_synthetic.csv, learn_synthetic.json, heldout_map_curve.png}.
 """
@@ -64,15 +66,16 @@ def load_infos(path: Path):
     return load(path)
 
 
-def make_world(work: Path, name: str, *, seed: int, scenes: int, samples: int) -> tuple[Path, Path, Path]:
-    """(dataroot, info file of all scenes, split file) of a synthetic world, generated once."""
+def make_world(work: Path, name: str, *, seed: int, scenes: int, samples: int,
+               rig: str = "nuscenes") -> tuple[Path, Path, Path]:
+    """(dataroot, info file of all scenes, split file) of a synthetic world on camera rig `rig`, generated once."""
     root, infos, split_file = work / name, work / f"{name}_infos", work / f"{name}_all.json"
-    want = {"seed": seed, "scenes": scenes, "samples_per_scene": samples}
+    want = {"seed": seed, "scenes": scenes, "samples_per_scene": samples, "rig": rig}
     meta = root / "synthetic.json"
     have = json.loads(meta.read_text()).get("config", {}) if meta.is_file() else {}
     if not all(have.get(k) == v for k, v in want.items()):
         polarbev("make-synthetic", "--out", str(root), "--seed", str(seed), "--scenes", str(scenes),
-                 "--samples-per-scene", str(samples))
+                 "--samples-per-scene", str(samples), "--rig", rig)
         if infos.exists():
             import shutil
 
@@ -142,14 +145,16 @@ def train_variant(work: Path, name: str, preset: str, overrides: list[str], *, w
     return run
 
 
-def evaluate(run_or_ckpt: Path, world, out: Path, *, split: str = "all", revolve: int = 0) -> dict:
+def evaluate(run_or_ckpt: Path, world, out: Path, *, split: str = "all", revolve: int = 0,
+             fov: bool = False) -> dict:
+    from polarbevdet.eval.fov import GRID
     from polarbevdet.inference.evaluate_checkpoint import evaluate_checkpoint
 
     root, infos, split_file = world
     out.mkdir(parents=True, exist_ok=True)
     r = evaluate_checkpoint(checkpoint=run_or_ckpt, infos=infos / "infos_all.npz", dataroot=root,
                             version="v1.0-synth", split=split, split_file=split_file, out_dir=out,
-                            revolve_step=revolve, batch_size=4)
+                            revolve_step=revolve, batch_size=4, eval_fov=GRID if fov else None)
     s = r.result.summary
     return {"step": r.step, "NDS": s["nd_score"], "mAP": s["mean_ap"],
             **{k: v for k, v in s["tp_errors"].items()}, "AP": s["mean_dist_aps"],
@@ -174,17 +179,19 @@ def zero_velocity_vel_err(out: Path, world) -> float:
     return float(s["tp_errors"]["vel_err"])
 
 
-def curve(run: Path, world, out: Path) -> list[dict]:
+def curve(run: Path, world, out: Path, *, fov: bool = False) -> list[dict]:
     from polarbevdet.checkpoint import list_checkpoints
 
     metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     points = []
     for step, path in list_checkpoints(run / "checkpoints"):
         elapsed = next((m["elapsed_s"] for m in metrics if m["step"] >= step), metrics[-1]["elapsed_s"])
-        row = evaluate(path, world, out / f"step_{step}")
-        points.append({"step": step, "minutes": elapsed / 60, "mAP": row["mAP"], "NDS": row["NDS"],
-                       "car": row["AP"]["car"], "mAVE": row["vel_err"],
-                       "zero_velocity_mAVE": zero_velocity_vel_err(out / f"step_{step}", world)})
+        row = evaluate(path, world, out / f"step_{step}", fov=fov)
+        point = {"step": step, "minutes": elapsed / 60, "mAP": row["mAP"], "NDS": row["NDS"], "car": row["AP"]["car"],
+                 "mAVE": row["vel_err"]}
+        if not fov:  # the zero-velocity reference is scored on the whole world
+            point["zero_velocity_mAVE"] = zero_velocity_vel_err(out / f"step_{step}", world)
+        points.append(point)
     return points
 
 
@@ -248,6 +255,10 @@ def main() -> None:
     ap.add_argument("--heldout-scenes", type=int, default=8)
     ap.add_argument("--samples-per-scene", type=int, default=20)
     ap.add_argument("--revolve", action="store_true")
+    ap.add_argument("--rig", default="nuscenes", help="the worlds' camera rig (make-synthetic --rig: nuscenes, "
+                                                      "waymo5, front3 or FILE.json)")
+    ap.add_argument("--eval-fov", action="store_true",
+                    help="score GT and detections inside each model's grid only (eval --eval-fov grid)")
     ap.add_argument("--throughput", action="store_true")
     ap.add_argument("--train-check", action="store_true")
     ap.add_argument("--steps", type=int, default=None,
@@ -275,9 +286,9 @@ def main() -> None:
     if args.combine:
         combine_reports(args.combine, work / "report")
         return
-    train_world = make_world(work, "train_world", seed=TRAIN_SEED, scenes=args.train_scenes,
+    train_world = make_world(work, "train_world", seed=TRAIN_SEED, scenes=args.train_scenes, rig=args.rig,
                              samples=args.samples_per_scene)
-    held_world = make_world(work, "heldout_world", seed=HELDOUT_SEED, scenes=args.heldout_scenes,
+    held_world = make_world(work, "heldout_world", seed=HELDOUT_SEED, scenes=args.heldout_scenes, rig=args.rig,
                             samples=args.samples_per_scene)
     report = work / "report"
     report.mkdir(exist_ok=True)
@@ -299,9 +310,11 @@ def main() -> None:
             curves[name] = done["curves"][name]
             continue
         metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-        curves[name] = curve(run, held_world, work / "eval" / name)
-        final = evaluate(run, held_world, work / "eval" / name / "final")
-        final["zero_velocity_vel_err"] = zero_velocity_vel_err(work / "eval" / name / "final", held_world)
+        curves[name] = curve(run, held_world, work / "eval" / name, fov=args.eval_fov)
+        final = evaluate(run, held_world, work / "eval" / name / "final", fov=args.eval_fov)
+        # (the zero-velocity reference is scored on the whole world: not comparable within a field of view)
+        final["zero_velocity_vel_err"] = (None if args.eval_fov else
+                                          zero_velocity_vel_err(work / "eval" / name / "final", held_world))
         row = {"variant": name, "preset": preset, "overrides": overrides, **final,
                "train_minutes": summary["elapsed_s"] / 60, "steps": summary["step"],
                "train_samples_per_s": summary["samples_per_s"], "data_wait": summary["data_wait"],
@@ -309,10 +322,10 @@ def main() -> None:
                "step_time_s": sum(m["step_time_s"] for m in metrics[-10:]) / len(metrics[-10:]),
                "wall_minutes": (time.perf_counter() - t0) / 60}
         if args.train_check:
-            own = evaluate(run, train_world, work / "eval" / name / "train_check", split="check")
+            own = evaluate(run, train_world, work / "eval" / name / "train_check", split="check", fov=args.eval_fov)
             row["train_scenes_mAP"], row["train_scenes_NDS"] = own["mAP"], own["NDS"]
         if args.revolve:
-            rev = evaluate(run, held_world, work / "eval" / name / "revolved", revolve=1)
+            rev = evaluate(run, held_world, work / "eval" / name / "revolved", revolve=1, fov=args.eval_fov)
             row.update({"revolved_NDS": rev["NDS"], "revolved_mAP": rev["mAP"], "NDS_drop": rev["NDS"] - final["NDS"],
                         "mAP_drop": rev["mAP"] - final["mAP"]})
         if args.throughput:

@@ -246,3 +246,31 @@ def test_nuscenes_keeps_its_fixed_ring(real_a, cfg):
                                         train=False)[0]])
     unnamed.camera_channels = ()  # a batch built by hand: six cameras are nuScenes'
     assert batch_rig(unnamed) is NUSCENES_RIG
+
+
+def test_tiny_waymo_polar_trains_and_is_scored_in_its_field_of_view(waymo5, tmp_path):
+    """The five-camera world end to end with the Waymo-grid preset: train 2 steps, then `eval --checkpoint
+    --eval-fov grid` keeps only what the ±0.64π, 75 m grid can see, and says so."""
+    root, infos = waymo5
+    cfg = get_preset("tiny-waymo-polar")
+    assert not cfg.grid.full_turn and not cfg.grid.circular  # ends, not a seam
+    assert cfg.grid.azimuth_range == pytest.approx((-0.64 * math.pi, 0.64 * math.pi))
+    run, ev = tmp_path / "run", tmp_path / "ev"
+    sets = [a for item in (*FAST_TRAIN_SET, "data.image_size=64,160") for a in ("--set", item)]
+    n = torch.get_num_threads()
+    try:
+        assert cli(["train", "--preset", "tiny-waymo-polar", "--infos", infos, "--dataroot", root, "--split", "train",
+                    "--run-dir", run, "--max-steps", "2", "--batch-size", "2", *sets]) == 0
+        scenes = [s["name"] for s in json.loads((root / "v1.0-synth" / "scene.json").read_text())]
+        split_file = tmp_path / "splits.json"
+        split_file.write_text(json.dumps({"mine": scenes}))  # (a predefined split name is a trainval one)
+        assert cli(["prepare-data", "--dataroot", root, "--split-file", split_file, "--out", tmp_path / "infos"]) == 0
+        assert cli(["eval", "--checkpoint", run, "--infos", tmp_path / "infos", "--dataroot", root, "--version",
+                    "v1.0-synth", "--split", "mine", "--split-file", split_file, "--eval-fov", "grid",
+                    "--out", ev]) == 0
+    finally:
+        torch.set_num_threads(n)
+    summary = json.loads((ev / "metrics_summary.json").read_text())
+    fov = summary["meta"]["eval_fov"]
+    assert fov["azimuth_deg"] == pytest.approx([-115.2, 115.2]) and fov["r_max"] == pytest.approx(75.0), fov
+    assert math.isfinite(summary["nd_score"]) and summary["meta"]["checkpoint"]["preset"] == "tiny-waymo-polar"

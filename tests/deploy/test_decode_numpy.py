@@ -17,7 +17,10 @@ from polarbevdet.model.heads.box_coder import make_box_coder
 from polarbevdet.model.heads.decode import DecodeConfig, decode_maps as decode_torch, top_k_by_index
 from polarbevdet.model.heads.nms import NMSConfig, rotated_iou_matrix as iou_torch
 
-GRIDS = {"polar": PolarGrid(n_azimuth=128, n_radius=32), "cartesian": CartesianGrid(n_x=64, n_y=64)}
+GRIDS = {"polar": PolarGrid(n_azimuth=128, n_radius=32), "cartesian": CartesianGrid(n_x=64, n_y=64),
+         # partial azimuth ranges: the authors' Waymo ±0.64π, and one behind the ego across ±π
+         "polar-partial": PolarGrid(n_azimuth=128, n_radius=32, theta_min=-0.64 * math.pi, theta_max=0.64 * math.pi),
+         "polar-rear": PolarGrid(n_azimuth=64, n_radius=32, theta_min=0.5 * math.pi, theta_max=1.5 * math.pi)}
 
 
 def _spec(cfg: DecodeConfig) -> DecodeSpec:

@@ -71,6 +71,8 @@ def test_export_then_eval_onnx_gives_the_checkpoints_metric(preset, trained, wor
     assert (spec["temporal"] is not None) == ("temporal" in preset)
     common = ["--infos", str(data_samples_infos), "--split", "synth_val", "--config", str(lenient_config),
               "--distance-bins", "0,20,40"]
+    fov = preset == "tiny-temporal-polar" and not trained  # one case scores in the model's grid (--eval-fov grid)
+    common += ["--eval-fov", "grid"] if fov else []
     code, out, err = _cli(capsys, "eval", "--onnx", str(exp / "model.onnx"), "--out", str(ev_onnx), *common)
     assert code == 0, err
     assert "ONNX Runtime" in out and "samples/s" in out
@@ -79,6 +81,10 @@ def test_export_then_eval_onnx_gives_the_checkpoints_metric(preset, trained, wor
     assert sorted(p.name for p in ev_onnx.iterdir()) == sorted(p.name for p in ev_ckpt.iterdir())
     a, b = _metrics(ev_onnx), _metrics(ev_ckpt)
     assert a["meta"]["onnx"]["preset"] == preset and "checkpoint" in b["meta"]
+    if fov:  # the export's grid and BEV origin are the checkpoint's: the same field of view, the same GT kept
+        fa, fb = a["meta"]["eval_fov"], b["meta"]["eval_fov"]
+        assert {k: v for k, v in fa.items() if k != "source"} == {k: v for k, v in fb.items() if k != "source"}
+        assert fa["pole"].startswith("each sample's camera centre") and fa["gt_inside"] > 0
     if not trained:
         assert a["nd_score"] > 0.01 and a["mean_ap"] > 0.01
     ra = json.loads((ev_onnx / "results_nusc.json").read_text())["results"]

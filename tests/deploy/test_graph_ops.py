@@ -17,8 +17,13 @@ from polarbevdet.model.frustum import DepthBins, frustum_to_bev, make_frustum, r
 
 ort = pytest.importorskip("onnxruntime")
 
+PARTIAL_GRIDS = [  # the authors' Waymo grid (±0.64π, 0-75 m) and one across ±π (behind the ego)
+    PolarGrid(n_azimuth=256, n_radius=96, r_max=75.0, z_min=-3, z_max=4, theta_min=-0.64 * math.pi,
+              theta_max=0.64 * math.pi),
+    PolarGrid(n_azimuth=64, n_radius=16, r_min=1.0, r_max=40.0, theta_min=0.5 * math.pi, theta_max=1.5 * math.pi)]
 GRIDS = [PolarGrid(n_azimuth=256, n_radius=64), PolarGrid(n_azimuth=128, n_radius=32, r_min=1.0, z_min=-3, z_max=5),
-         CartesianGrid(n_x=128, n_y=128), CartesianGrid(n_x=64, n_y=32, x_min=-20, x_max=44, y_min=-8, y_max=8)]
+         CartesianGrid(n_x=128, n_y=128), CartesianGrid(n_x=64, n_y=32, x_min=-20, x_max=44, y_min=-8, y_max=8),
+         *PARTIAL_GRIDS]
 
 
 def _in_ort(fn, *args: torch.Tensor):
@@ -76,7 +81,11 @@ def test_polar_wraps_into_minus_pi_pi():
     assert float(theta[-10]) == -math.pi  # atan2(+0, -1) = π goes to -π, as the grids do
 
 
-@pytest.mark.parametrize("grid", GRIDS, ids=lambda g: f"{g.kind}-{g.shape}")
+def _grid_id(g) -> str:
+    return f"{g.kind}-{g.shape}" + ("" if g.kind != "polar" or g.periodic else f"-from-{g.theta_min:.2f}")
+
+
+@pytest.mark.parametrize("grid", GRIDS, ids=_grid_id)
 def test_cell_index_equals_the_models_binning(grid):
     g = torch.Generator().manual_seed(1)
     n = 60000
@@ -101,6 +110,26 @@ def test_cell_index_equals_the_models_binning(grid):
     (ort_cells,) = _in_ort(lambda p: graph_ops.flat_cell_index(grid, p), pts)
     assert np.array_equal(ort_cells, ref.numpy()), int((ort_cells != ref.numpy()).sum())
     assert 0.03 < float((ref >= 0).double().mean()) < 0.99  # both inside and outside points are exercised
+
+
+@pytest.mark.parametrize("grid", PARTIAL_GRIDS, ids=_grid_id)
+def test_partial_grid_ends_bin_as_the_model_in_onnx_runtime(grid):
+    """Both ends of a partial azimuth range (1e-10 of a cell either side: inside the model's re-binning band, outside
+    the export's few-ulp disagreement; half a cell and more out), random azimuths, both binnings."""
+    t = torch.tensor([grid.theta_min, grid.theta_max], dtype=torch.float64)
+    d = grid.azimuth_step * torch.tensor([1e-10, -1e-10, 0.5, -0.5, 1.5, -1.5], dtype=torch.float64)
+    theta = (t[:, None] + d[None]).reshape(-1)  # 12
+    g = torch.Generator().manual_seed(2)
+    theta = torch.cat([theta, (torch.rand(700, generator=g, dtype=torch.float64) * 2 - 1) * math.pi])
+    r = grid.r_min + (torch.arange(0, grid.n_radius, 3, dtype=torch.float64) + 0.37) * grid.radius_step  # off edges
+    tt, rr = torch.meshgrid(theta, r, indexing="ij")
+    pts = torch.stack([rr * torch.cos(tt), rr * torch.sin(tt), torch.zeros_like(rr)], -1).reshape(-1, 3)
+    for binning in ("floor", "truncate"):
+        ref = flat_cell_index(grid, pts, binning)
+        assert torch.equal(graph_ops.flat_cell_index(grid, pts, binning), ref), binning
+        (ort_cells,) = _in_ort(lambda p: graph_ops.flat_cell_index(grid, p, binning), pts)
+        assert np.array_equal(ort_cells, ref.numpy()), (binning, int((ort_cells != ref.numpy()).sum()))
+        assert 0.2 < float((ref >= 0).double().mean()) < 0.8
 
 
 def test_inverses_and_frustum_points_equal_the_models():

@@ -7,6 +7,7 @@ DCN offsets of a few pixels, so that a wrong graph shows beyond float rounding."
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -95,6 +96,10 @@ TEMPORAL = {
     "tiny-temporal-polar": ("tiny-temporal-polar", ("data.image_size=64,160",)),
     "tiny-temporal-cartesian-recursive": ("tiny-temporal-cartesian", ("temporal.align_mode=recursive",)),
     "tiny-temporal-stereo-polar": ("tiny-temporal-stereo-polar", ()),
+    # a partial azimuth range (the authors' Waymo ±0.64π): binning, zero padding, alignment and decoding at its ends
+    "tiny-temporal-polar-partial": ("tiny-temporal-polar", ("data.image_size=64,160",
+                                                            f"grid.azimuth_range={-0.64 * math.pi!r},"
+                                                            f"{0.64 * math.pi!r}")),
 }
 
 

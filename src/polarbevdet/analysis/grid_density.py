@@ -9,7 +9,11 @@ Definition (docs/analysis.md): a cell c counts with the fraction of its area ins
 computed from closed forms (`analysis.annulus`), never by sampling:
 - polar: the cells of row j (radius [ρ_j, ρ_j+1)) are N_θ equal annular sectors, so row j contributes
   N_θ · area(ring_j ∩ A) / area(ring_j); beyond r_max (and below r_min) there are no cells. For an annulus of
-  whole rows with mean radius r̄ this is N_θ / (2π r̄ δ_r) cells per m².
+  whole rows with mean radius r̄ this is N_θ / (2π r̄ δ_r) cells per m². A partial azimuth range [θ0, θ1)
+  (Δ = θ1 − θ0) covers the fraction Δ/2π of every ring and annulus: the same N_θ cells per row (the ratio is
+  unchanged), covered area × Δ/2π, so N_θ / (Δ r̄ δ_r) cells per m² of what it covers — and, per m² of the
+  whole annulus (the column `cells_per_m2`, area outside the grid counting 0 as for the Cartesian square),
+  N_θ / (2π r̄ δ_r) again.
 - Cartesian: all cells have the same area δ_x δ_y and tile the rectangle R, so Σ_c area(c ∩ A) / area(c) =
   area(R ∩ A) / (δ_x δ_y) exactly; the square covers its corners out to h√2 (72.4 m for ±51.2 m).
 `cell_areas_in_annulus` gives the per-cell areas themselves (for cross-checks and pictures).
@@ -49,7 +53,8 @@ def cells_in_annulus(*, grid: PolarGrid | CartesianGrid, lo: float, hi: float) -
         rho = radius_edges(grid)  # N_r + 1
         ring = ring_annulus_area(r0=rho[:-1], r1=rho[1:], lo=lo, hi=hi)  # N_r  area of each row inside A
         full = annulus_area(lo=rho[:-1], hi=rho[1:])  # N_r  area of each row
-        return float(grid.n_azimuth * np.sum(ring / full)), float(np.sum(ring))
+        sector = grid.azimuth_span / (2 * np.pi)  # the share of each ring the columns cover (1: a full turn)
+        return float(grid.n_azimuth * np.sum(ring / full)), float(np.sum(ring)) * sector
     covered = float(rect_annulus_area(x0=grid.x_min, x1=grid.x_max, y0=grid.y_min, y1=grid.y_max, lo=lo, hi=hi))
     return covered / (grid.x_step * grid.y_step), covered
 
@@ -58,7 +63,8 @@ def cell_areas_in_annulus(*, grid: PolarGrid | CartesianGrid, lo: float, hi: flo
     """Area of every cell inside [lo, hi): (rows, cols) = `grid.shape`, m²."""
     if isinstance(grid, PolarGrid):
         rho = radius_edges(grid)
-        ring = ring_annulus_area(r0=rho[:-1], r1=rho[1:], lo=lo, hi=hi) / grid.n_azimuth  # N_r
+        sector = grid.azimuth_span / (2 * np.pi)
+        ring = ring_annulus_area(r0=rho[:-1], r1=rho[1:], lo=lo, hi=hi) * sector / grid.n_azimuth  # N_r
         return np.repeat(ring[:, None], grid.n_azimuth, axis=1)  # N_r, N_θ
     xe = _axis_edges(grid.x_min, grid.x_max, grid.n_x)  # N_x + 1
     ye = _axis_edges(grid.y_min, grid.y_max, grid.n_y)  # N_y + 1

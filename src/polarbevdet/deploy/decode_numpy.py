@@ -70,7 +70,7 @@ def decode_boxes(grid: PolarGrid | CartesianGrid, row: np.ndarray, col: np.ndarr
     yaw = np.arctan2(rot[..., 0], rot[..., 1])
     size = np.exp(dim)  # ..., 3
     if isinstance(grid, PolarGrid):
-        theta = (col.astype(f) + reg[..., 0]) * f(grid.azimuth_step) - f(math.pi)
+        theta = (col.astype(f) + reg[..., 0]) * f(grid.azimuth_step) + f(grid.theta_min)
         r = f(grid.r_min) + (row.astype(f) + reg[..., 1]) * f(grid.radius_step)
         cos_t, sin_t = np.cos(theta), np.sin(theta)
         x, y = r * cos_t, r * sin_t

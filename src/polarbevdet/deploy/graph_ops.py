@@ -10,9 +10,11 @@ from Mul / Add / Div / Sin / Cos / Floor / Where only, all in float64:
 - `atan2`: a float32 atan2 (one ulp ≈ 1e-7 rad) refined by one Newton step on f(θ) = x·sin θ − y·cos θ in float64:
   the error e becomes e − tan e ≈ −e³/3 (< 1e-20), so the result is float64-accurate (a few ulp of atan2);
 - `flat_cell_index`: the binning rule of `grids_torch.cell_index` (floor, θ = π wraps to column 0, θ just
-  below π clamped, valid rows / columns / heights; or the authors' truncation, `binning="truncate"`, written as
-  Where(x ≥ 0, Floor, Ceil) since ONNX has no Trunc) without its numpy re-binning of points within 1e-9 of a cell
-  edge: the two agree except for points within a few ulp of an edge (tests/deploy/test_graph_ops.py).
+  below π clamped, valid rows / columns / heights, the azimuth offset from θ0 folded by
+  `grids_torch.azimuth_offset` (Sub / Add / Where) and, on a partial azimuth range, the columns beyond either
+  end invalid; or the authors' truncation, `binning="truncate"`, written as Where(x ≥ 0, Floor, Ceil) since ONNX
+  has no Trunc) without its numpy re-binning of points within 1e-9 of a cell edge: the two agree except for
+  points within a few ulp of an edge (tests/deploy/test_graph_ops.py).
 
 All functions run in eager PyTorch too (the tests compare them with the model's functions there).
 """
@@ -24,6 +26,7 @@ import math
 import torch
 
 from polarbevdet.geometry.grids import BEVGrid, CartesianGrid, PolarGrid
+from polarbevdet.geometry.grids_torch import azimuth_offset
 
 TWO_PI = 2.0 * math.pi
 
@@ -88,7 +91,7 @@ def _flat_cell_index_truncated(grid: BEVGrid, p: torch.Tensor) -> torch.Tensor:
     """The authors' `.long()` binning (`grids_torch.cell_index(binning="truncate")`): (...) int64, -1 outside."""
     if isinstance(grid, PolarGrid):
         x, y = p[..., 0], p[..., 1]
-        col = truncate((atan2(y, x) + math.pi) / grid.azimuth_step)  # atan2 ∈ [-π, π], not wrapped
+        col = truncate(azimuth_offset(grid, atan2(y, x)) / grid.azimuth_step)  # atan2 ∈ [-π, π], not wrapped
         row = truncate((torch.sqrt(x * x + y * y) - grid.r_min) / grid.radius_step)
     elif isinstance(grid, CartesianGrid):
         col = truncate((p[..., 0] - grid.x_min) / grid.x_step)
@@ -112,10 +115,13 @@ def flat_cell_index(grid: BEVGrid, points: torch.Tensor, binning: str = "floor")
     z = p[..., 2]
     if isinstance(grid, PolarGrid):
         theta, r = to_polar(p[..., :2])
-        col = torch.floor((theta + math.pi) / grid.azimuth_step)
-        col = torch.clamp(col, max=grid.n_azimuth - 1)  # θ = π - ε may round to N_θ
+        col = torch.floor(azimuth_offset(grid, theta) / grid.azimuth_step)
         row = torch.floor((r - grid.r_min) / grid.radius_step)
         valid = (r >= grid.r_min) & (row >= 0) & (row < grid.n_radius) & (col >= 0)
+        if grid.periodic:
+            col = torch.clamp(col, max=grid.n_azimuth - 1)  # θ = θ0 + 2π - ε may round to N_θ
+        else:
+            valid = valid & (col < grid.n_azimuth)  # beyond the upper end of a partial range
     elif isinstance(grid, CartesianGrid):
         col = torch.floor((p[..., 0] - grid.x_min) / grid.x_step)
         row = torch.floor((p[..., 1] - grid.y_min) / grid.y_step)

@@ -104,9 +104,10 @@ def evaluate_onnx(*, onnx: str | os.PathLike, infos: str | os.PathLike, dataroot
                   split: str, out_dir: str | os.PathLike, split_file: str | os.PathLike | None = None,
                   format_only: bool = False, distance_bins: Sequence[float] | None = None, detection_cfg=None,
                   workers: int = 1, threads: int | None = None, results_name: str = "results_nusc.json",
-                  progress: bool = True) -> OnnxEval:
+                  progress: bool = True, eval_fov=None) -> OnnxEval:
     """Inference of the exported graph `onnx` on `split` into out_dir/results_name, then the metric (the report of
-    `eval --checkpoint`; metrics_summary.json's meta names the graph)."""
+    `eval --checkpoint`; metrics_summary.json's meta names the graph). `eval_fov`: as `eval --checkpoint`
+    (`eval.fov.resolve_eval_fov`; GRID = the export's grid about its BEV origin)."""
     from polarbevdet.data.infofiles.infos import load_infos
     from polarbevdet.eval.evaluate import evaluate_results
     from polarbevdet.data.infofiles.locate import locate_info_file
@@ -114,11 +115,18 @@ def evaluate_onnx(*, onnx: str | os.PathLike, infos: str | os.PathLike, dataroot
     info_file = locate_info_file(infos, split, dataroot=dataroot, version=version, split_file=split_file)
     detector = OnnxDetector(onnx, threads=threads)
     out_path = Path(out_dir) / results_name
-    pred = predict_onnx_to_results(detector=detector, records=load_infos(info_file), dataroot=dataroot,
+    records = load_infos(info_file)
+    pred = predict_onnx_to_results(detector=detector, records=records, dataroot=dataroot,
                                    out_path=out_path, workers=workers, progress=progress)
     result = None
     if not format_only:
+        from polarbevdet.eval.fov import resolve_eval_fov
+        from polarbevdet.model.config import config_from_dict
+
+        camera_centre = config_from_dict(detector.spec.doc["model_config"]).data.align_camera_center
+        fov = resolve_eval_fov(eval_fov, grid=detector.spec.grid(), camera_centre=camera_centre, records=records,
+                               source=f"the grid of {detector.spec.model_path}")
         result = evaluate_results(out_path, dataroot=dataroot, version=version, split=split, split_file=split_file,
-                                  cfg=detection_cfg, distance_bins=distance_bins)
+                                  cfg=detection_cfg, distance_bins=distance_bins, fov=fov)
         result.summary.setdefault("meta", {})["onnx"] = detector.spec.source()
     return OnnxEval(prediction=pred, result=result, spec=detector.spec)

@@ -4,7 +4,8 @@
     opset, batch, cameras, with_depth, inputs / outputs [{name, shape, dtype, doc}] in graph order,
     temporal {history_frames, stereo, memory: [[input, output], ...], protocol} or null,
     fixed_geometry {sample_token, pix_T_cam, post_T_img, bev_T_cam} or null,
-    grid {kind, ...PolarGrid / CartesianGrid fields}, classes [10 names], image {size, mean, std},
+    grid {kind, ...PolarGrid / CartesianGrid fields (polar: theta_min, theta_max in radians)},
+    classes [10 names], image {size, mean, std},
     decoding {box_coder, score_threshold, top_k, post_center_range, nms {...} or null},
     model_config (the checkpoint's, `model.config.config_to_dict`), versions {...}, verification {...}, created
 
@@ -83,9 +84,9 @@ class ExportSpec:
         """The BEV grid of the head's maps."""
         g = dict(self.doc["grid"])
         kind = g.pop("kind")
-        try:
+        try:  # an export.json written before partial azimuth ranges has no theta_min / theta_max: the full turn
             return PolarGrid(**g) if kind == "polar" else CartesianGrid(**g)
-        except TypeError as exc:
+        except (TypeError, ValueError) as exc:
             raise UserError(f"{self.path}: grid: {exc}") from None
 
     def source(self) -> dict[str, Any]:

@@ -1,7 +1,7 @@
 """The nuScenes detection evaluation pipeline: tables + results file -> the devkit's metrics (spec, all §).
 
-    split -> results (validated) -> GT -> ego distances -> filters -> per (class, threshold) matching
-          -> AP / TP errors / NDS (+ optional distance breakdown)
+    split -> results (validated) -> GT -> ego distances -> filters (+ optional field of view, `eval.fov`)
+          -> per (class, threshold) matching -> AP / TP errors / NDS (+ optional distance breakdown)
 
 `evaluate_results` is what `polarbev eval --results` runs; `evaluate_boxes` is the in-memory core for
 callers that already hold filtered `BoxArrays`. Nothing here imports torch.
@@ -24,7 +24,8 @@ from polarbevdet.eval.boxes import BoxArrays
 from polarbevdet.eval.config import DetectionConfig
 from polarbevdet.eval.distance import distance_breakdown
 from polarbevdet.eval.filters import ego_distance, keep_mask
-from polarbevdet.eval.gt import lidar_ego_translations, load_ground_truth
+from polarbevdet.eval.fov import FieldOfView, fov_mask
+from polarbevdet.eval.gt import lidar_ego_poses, lidar_ego_translations, load_ground_truth
 from polarbevdet.eval.metrics import metrics_summary, summarize
 from polarbevdet.eval.background import ResultsLoader
 from polarbevdet.eval.split import EvalSplit, select_split
@@ -40,6 +41,7 @@ class EvalResult:
     distance_rows: list[dict[str, Any]] | None = None  # distance_breakdown.csv
     warnings: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    fov: dict[str, Any] | None = None  # --eval-fov: summary["meta"]["eval_fov"] (what, and the boxes it dropped)
 
 
 def evaluate_boxes(gt: BoxArrays, pred: BoxArrays, *, cfg: DetectionConfig) -> tuple[dict[str, Any], dict]:
@@ -61,23 +63,26 @@ def evaluate_results(
     distance_bins: Sequence[float] | None = None,
     fork: bool | None = None,
     foreign_hint: str | None = None,
+    fov: FieldOfView | None = None,
 ) -> EvalResult:
     """Evaluate a nuScenes results file exactly as nuscenes-devkit 1.2.0 `DetectionEval` does.
 
     `split`: a predefined split name, a name of `<version>/splits.json`, or (with `split_file`) a name of that
     file. `fork`: parse the results file in a child process while the GT loads (default: where `os.fork`
     exists, unless POLARBEV_EVAL_FORK=0); the numbers do not depend on it. `foreign_hint`: see `load_results`.
+    `fov`: score only GT and predictions inside this field of view (`eval.fov`, `--eval-fov`), stated in the
+    summary's meta (`eval_fov`); None (the default) is the devkit's metric unchanged.
     """
     with gc_paused():
         return _evaluate_results(results_path, dataroot=dataroot, version=version, split=split,
                                  split_file=split_file, cfg=cfg, distance_bins=distance_bins, fork=fork,
-                                 foreign_hint=foreign_hint)
+                                 foreign_hint=foreign_hint, fov=fov)
 
 
 def _evaluate_results(results_path: str | os.PathLike, *, dataroot: str | os.PathLike, version: str, split: str,
                       split_file: str | os.PathLike | None, cfg: DetectionConfig | None,
                       distance_bins: Sequence[float] | None, fork: bool | None,
-                      foreign_hint: str | None = None) -> EvalResult:
+                      foreign_hint: str | None = None, fov: FieldOfView | None = None) -> EvalResult:
     cfg = cfg or DetectionConfig.default()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -89,7 +94,10 @@ def _evaluate_results(results_path: str | os.PathLike, *, dataroot: str | os.Pat
                            split_name=split, fork=fork, foreign_hint=foreign_hint)
     try:
         gt, racks = load_ground_truth(tables, es.sample_tokens)
-        ego = lidar_ego_translations(tables, es.sample_tokens)
+        if fov is None:
+            ego, ego_rotation = lidar_ego_translations(tables, es.sample_tokens), None
+        else:
+            ego, ego_rotation = lidar_ego_poses(tables, es.sample_tokens)
     except BaseException:
         loader.cancel()
         raise
@@ -107,6 +115,13 @@ def _evaluate_results(results_path: str | os.PathLike, *, dataroot: str | os.Pat
     gt_dist, pred_dist = ego_distance(gt, ego), ego_distance(pred, ego)
     gk = keep_mask(gt, ego_xyz=ego, racks=racks, cfg=cfg, dist=gt_dist)
     pk = keep_mask(pred, ego_xyz=ego, racks=racks, cfg=cfg, dist=pred_dist)
+    fov_meta = None
+    if fov is not None:  # both sides: a box outside is neither a miss nor a false positive
+        pose = dict(ego_translation=ego, ego_rotation=ego_rotation, sample_tokens=list(es.sample_tokens))
+        g_in, p_in = fov_mask(gt, fov, **pose), fov_mask(pred, fov, **pose)
+        fov_meta = {**fov.describe(), "gt_outside": int((gk & ~g_in).sum()), "pred_outside": int((pk & ~p_in).sum()),
+                    "gt_inside": int((gk & g_in).sum()), "pred_inside": int((pk & p_in).sum())}
+        gk, pk = gk & g_in, pk & p_in
     gt_f, pred_f = gt.subset(gk), pred.subset(pk)
     t3 = time.perf_counter()
     summary, cv = evaluate_boxes(gt_f, pred_f, cfg=cfg)
@@ -122,7 +137,8 @@ def _evaluate_results(results_path: str | os.PathLike, *, dataroot: str | os.Pat
         timings["distance_breakdown"] = time.perf_counter() - t4
     n_gt = {n: int((gt_f.label == CLASS_INDEX[n]).sum()) for n in cfg.class_names}
     n_pred = {n: int((pred_f.label == CLASS_INDEX[n]).sum()) for n in cfg.class_names}
+    meta = preds.meta if fov_meta is None else {**(preds.meta or {}), "eval_fov": fov_meta}
     return EvalResult(
-        summary=metrics_summary(cfg, summary, eval_time=eval_time, meta=preds.meta), curves=cv, n_gt=n_gt, n_pred=n_pred,
-        split=es, distance_rows=rows, warnings=preds.warnings, timings=timings,
+        summary=metrics_summary(cfg, summary, eval_time=eval_time, meta=meta), curves=cv, n_gt=n_gt, n_pred=n_pred,
+        split=es, distance_rows=rows, warnings=preds.warnings, timings=timings, fov=fov_meta,
     )

@@ -6,7 +6,8 @@ devkit's velocity rule, table order); here they are flattened into one `BoxArray
 size <= 0 is a one-line error naming its token (the devkit refuses it too).
 
 Ego position: the ego pose of each sample's key-frame LIDAR_TOP `sample_data` (the devkit's
-`sample['data']['LIDAR_TOP']`: of several key-frame records of one channel the last in table order wins).
+`sample['data']['LIDAR_TOP']`: of several key-frame records of one channel the last in table order wins); its
+rotation too where `--eval-fov` needs the key ego frame (`lidar_ego_poses`).
 """
 
 from __future__ import annotations
@@ -59,6 +60,13 @@ def load_ground_truth(tables: NuScenesTables, sample_tokens: Sequence[str]) -> t
 
 def lidar_ego_translations(tables: NuScenesTables, sample_tokens: Sequence[str]) -> np.ndarray:
     """Global ego position at each sample's key-frame LIDAR_TOP. Shape S, 3."""
+    return lidar_ego_poses(tables, sample_tokens, rotation=False)[0]
+
+
+def lidar_ego_poses(tables: NuScenesTables, sample_tokens: Sequence[str], *, rotation: bool = True
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Global ego pose at each sample's key-frame LIDAR_TOP: translation (S, 3) and, with `rotation`, the
+    quaternion (S, 4) (w, x, y, z; `--eval-fov` needs the heading), else None."""
     want = {t: i for i, t in enumerate(sample_tokens)}
     channel_of_cs: dict[str, str] = {}
     sensors = {tables.field("sensor", s, "token"): s for s in tables.table("sensor")}
@@ -86,6 +94,7 @@ def lidar_ego_translations(tables: NuScenesTables, sample_tokens: Sequence[str])
         if channel == LIDAR_CHANNEL:
             lidar_sd[s] = sd  # the last key frame of the channel wins, as in the devkit's reverse index
     out = np.empty((len(sample_tokens), 3), dtype=np.float64)
+    quat = np.empty((len(sample_tokens), 4), dtype=np.float64) if rotation else None
     for s, sd in enumerate(lidar_sd):
         if sd is None:
             raise UserError(f"table sample_data: sample {sample_tokens[s]} has no key-frame {LIDAR_CHANNEL} record "
@@ -96,4 +105,10 @@ def lidar_ego_translations(tables: NuScenesTables, sample_tokens: Sequence[str])
             raise UserError(f"table ego_pose: record {pose.get('token', '?')} field 'translation' = {t!r}: "
                             "expected 3 numbers")
         out[s] = t
-    return out
+        if quat is not None:
+            q = tables.field("ego_pose", pose, "rotation")
+            if not (isinstance(q, list) and len(q) == 4 and all(isinstance(x, (int, float)) for x in q)):
+                raise UserError(f"table ego_pose: record {pose.get('token', '?')} field 'rotation' = {q!r}: "
+                                "expected 4 numbers (w, x, y, z)")
+            quat[s] = q
+    return out, quat

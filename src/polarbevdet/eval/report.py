@@ -78,7 +78,9 @@ def print_report(result, *, console=None) -> None:
 
     console = console or Console()
     s = result.summary
-    head = Table(title="nuScenes detection (devkit 1.2.0 metric)", show_header=False, title_justify="left")
+    fov = getattr(result, "fov", None)  # --eval-fov: only boxes inside it were scored
+    title = "nuScenes detection (devkit 1.2.0 metric" + (", inside a field of view)" if fov else ")")
+    head = Table(title=title, show_header=False, title_justify="left")
     head.add_column("metric")
     head.add_column("value", justify="right")
     head.add_row("mAP", f"{s['mean_ap']:.4f}")
@@ -89,6 +91,10 @@ def print_report(result, *, console=None) -> None:
     source = (s.get("meta") or {}).get("checkpoint")
     if isinstance(source, dict):  # eval --checkpoint: which file, step and weights were scored
         head.add_row("Checkpoint", f"{source.get('path')} (step {source.get('step')}, {source.get('weights')} weights)")
+    if fov:
+        from polarbevdet.eval.fov import fov_text
+
+        head.add_row("Field of view", fov_text(fov), style="bold")
     console.print(head)
     table = Table(title="Per-class results", title_justify="left")
     for col in ("Object Class", "AP", "ATE", "ASE", "AOE", "AVE", "AAE", "GT", "Pred"):

@@ -2,9 +2,11 @@
 
 Binning rule (docs/conventions.md): index = floor((value - lower) / step), cell centre = lower + (index + 0.5)·step.
 Polar: θ = atan2(y, x) wrapped to [-π, π) (θ = π exactly, i.e. atan2(+0, -1), goes to column 0, never dropped),
-column = floor((θ + π) / Δθ) clamped to N_θ - 1 (θ just below π can round up to N_θ),
-row = floor((r - r_min) / Δr). `binning="truncate"` is the authors' `.long()` rule (`grids.bin_coordinate`, the numpy
-reference's docstring): truncation toward zero, θ = atan2 ∈ (-π, π] unwrapped, φ = π dropped.
+column = floor(azimuth_offset(θ) / Δθ) with the offset from θ0 of `PolarGrid.azimuth_offset` (on the default full
+turn θ + π); a full turn clamps to N_θ - 1 (θ just below θ0 + 2π can round up to N_θ), a partial range marks
+columns outside [0, N_θ) invalid; row = floor((r - r_min) / Δr). `binning="truncate"` is the authors' `.long()`
+rule (`grids.bin_coordinate`, the numpy reference's docstring): truncation toward zero, θ = atan2 ∈ (-π, π]
+unwrapped, φ = π dropped on the default grid.
 
 Agreement with the numpy reference is exact, not approximate:
 - everything is computed in float64 whatever the input dtype (`cell_index(points)` equals the numpy
@@ -23,7 +25,7 @@ import math
 import numpy as np
 import torch
 
-from polarbevdet.geometry.grids import BINNINGS, BEVGrid, Binning, CartesianGrid, PolarGrid
+from polarbevdet.geometry.grids import BINNINGS, TWO_PI, BEVGrid, Binning, CartesianGrid, PolarGrid
 
 # Continuous bin coordinates closer than this to an integer are re-binned by the numpy reference. The float64
 # disagreement between the two atan2 implementations is ≤ 1 ulp of θ, i.e. < 1e-13 in bin units.
@@ -43,6 +45,18 @@ def cartesian_to_polar(xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return theta, torch.hypot(xy[..., 0], xy[..., 1])
 
 
+def azimuth_offset(grid: PolarGrid, theta: torch.Tensor) -> torch.Tensor:
+    """θ (radians) -> θ - θ0 folded as `PolarGrid.azimuth_offset` (the numpy reference): into [0, 2π) on a full
+    turn, into the 2π window centred on the grid otherwise. IEEE-exact operations only (Sub, Add, Less, Where),
+    so it equals the reference on equal θ, and it exports to ONNX."""
+    rel = theta - grid.theta_min
+    if grid.periodic:
+        return torch.where(rel < 0, rel + TWO_PI, rel)  # θ0 = -π: never (θ ≥ -π)
+    lo = 0.5 * grid.azimuth_span - math.pi
+    rel = torch.where(rel < lo, rel + TWO_PI, rel)
+    return torch.where(rel >= lo + TWO_PI, rel - TWO_PI, rel)
+
+
 def polar_to_cartesian(theta: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
     """(θ, r) -> xy (..., 2)."""
     return torch.stack([r * torch.cos(theta), r * torch.sin(theta)], dim=-1)
@@ -58,7 +72,7 @@ def _cell_index_truncated(grid: BEVGrid, p: torch.Tensor):
     """The authors' `.long()` binning of float64 points (..., 3) -> (row, col, valid, ambiguous or None)."""
     z = p[..., 2]
     if isinstance(grid, PolarGrid):
-        u_col = (torch.atan2(p[..., 1], p[..., 0]) + math.pi) / grid.azimuth_step  # (-π, π] unwrapped
+        u_col = azimuth_offset(grid, torch.atan2(p[..., 1], p[..., 0])) / grid.azimuth_step  # (-π, π] unwrapped
         u_row = (torch.hypot(p[..., 0], p[..., 1]) - grid.r_min) / grid.radius_step
         shape = (grid.n_radius, grid.n_azimuth)
         ambiguous = _ambiguous(u_col, torch.floor(u_col)) | _ambiguous(u_row, torch.floor(u_row))
@@ -92,12 +106,15 @@ def cell_index(grid: BEVGrid, points: torch.Tensor, binning: Binning = "floor"
         row, col, valid, ambiguous = _cell_index_truncated(grid, p)
     elif isinstance(grid, PolarGrid):
         theta, r = cartesian_to_polar(p[..., :2])
-        u_col = theta.add_(math.pi).div_(grid.azimuth_step)  # ≥ 0 since θ ≥ -π
+        u_col = azimuth_offset(grid, theta).div_(grid.azimuth_step)  # full turn: ≥ 0
         u_row = (r - grid.r_min).div_(grid.radius_step)
         col, row = torch.floor(u_col), torch.floor(u_row)
         ambiguous = _ambiguous(u_col, col) | _ambiguous(u_row, row)
-        col.clamp_(max=grid.n_azimuth - 1)  # θ = π - ε may round to N_θ
         valid = (r >= grid.r_min) & (row >= 0) & (row < grid.n_radius)  # NaN/inf compare False: invalid
+        if grid.periodic:
+            col.clamp_(max=grid.n_azimuth - 1)  # θ = θ0 + 2π - ε may round to N_θ
+        else:
+            valid &= (col >= 0) & (col < grid.n_azimuth)  # beyond either end of a partial range
     elif isinstance(grid, CartesianGrid):
         col = torch.floor((p[..., 0] - grid.x_min) / grid.x_step)
         row = torch.floor((p[..., 1] - grid.y_min) / grid.y_step)
@@ -139,9 +156,7 @@ def flat_cell_index(grid: BEVGrid, points: torch.Tensor, binning: Binning = "flo
 def cell_centres(grid: BEVGrid, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
     """(rows, cols, 2) xy of every cell centre, as the numpy `grid.cell_centres`."""
     if isinstance(grid, PolarGrid):
-        theta = -math.pi + (torch.arange(grid.n_azimuth, dtype=torch.float64, device=device) + 0.5) * grid.azimuth_step
-        r = grid.r_min + (torch.arange(grid.n_radius, dtype=torch.float64, device=device) + 0.5) * grid.radius_step
-        rr, tt = torch.meshgrid(r, theta, indexing="ij")
+        tt, rr = cell_centres_polar(grid, torch.float64, device).unbind(-1)  # N_r, N_θ each
         return polar_to_cartesian(tt, rr).to(dtype)
     if isinstance(grid, CartesianGrid):
         x = grid.x_min + (torch.arange(grid.n_x, dtype=torch.float64, device=device) + 0.5) * grid.x_step
@@ -152,8 +167,9 @@ def cell_centres(grid: BEVGrid, dtype: torch.dtype = torch.float64, device=None)
 
 
 def cell_centres_polar(grid: PolarGrid, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
-    """(N_r, N_θ, 2) (θ, r) of every polar cell centre."""
-    theta = -math.pi + (torch.arange(grid.n_azimuth, dtype=torch.float64, device=device) + 0.5) * grid.azimuth_step
+    """(N_r, N_θ, 2) (θ, r) of every polar cell centre, θ = θ0 + (i + ½)Δθ."""
+    index = torch.arange(grid.n_azimuth, dtype=torch.float64, device=device)  # N_θ
+    theta = grid.theta_min + (index + 0.5) * grid.azimuth_step
     r = grid.r_min + (torch.arange(grid.n_radius, dtype=torch.float64, device=device) + 0.5) * grid.radius_step
     rr, tt = torch.meshgrid(r, theta, indexing="ij")
     return torch.stack([tt, rr], dim=-1).to(dtype)

@@ -78,9 +78,11 @@ def evaluate_checkpoint(
     results_name: str = RESULTS_NAME,
     revolve_mode: str = "rig",
     progress: bool = True,
+    eval_fov=None,
 ) -> CheckpointEval:
     """Inference of `checkpoint` on `split` into out_dir/results_name, then the metric (not with format_only).
-    revolve_step K > 0: the revolving test (`inference.revolve`; `revolve_mode` "rig" or "slots")."""
+    revolve_step K > 0: the revolving test (`inference.revolve`; `revolve_mode` "rig" or "slots"). `eval_fov`: a
+    `eval.fov.FieldOfView`, or `eval.fov.GRID` for the checkpoint's own grid (`eval.fov.resolve_eval_fov`)."""
     from polarbevdet.data.infofiles.infos import load_infos
     from polarbevdet.utils.device import resolve_device
     from polarbevdet.eval.evaluate import evaluate_results
@@ -103,8 +105,12 @@ def evaluate_checkpoint(
             # prepare-data --split-file F wrote this info file; without F here, its own scene list is the split
             own, note = split_file_of_infos(records, split, dataroot=dataroot, version=version, given=split_file,
                                             folder=Path(tmp))
+            from polarbevdet.eval.fov import resolve_eval_fov
+
+            fov = resolve_eval_fov(eval_fov, grid=cfg.grid.build(), camera_centre=cfg.data.align_camera_center,
+                                   records=records, source=f"the grid of checkpoint {ckpt.path}")
             result = evaluate_results(out_path, dataroot=dataroot, version=version, split=split, split_file=own,
-                                      cfg=detection_cfg, distance_bins=distance_bins)
+                                      cfg=detection_cfg, distance_bins=distance_bins, fov=fov)
         if note:
             result.warnings.insert(0, note)
         # which weights were scored: metrics_summary.json's meta and the printed table say it

@@ -1,11 +1,13 @@
 """Azimuth-periodic padding for BEV convolutions (the ±π seam of the polar map).
 
-A polar BEV map (B, C, N_r, N_θ) is periodic along its columns: column N_θ - 1 (θ just below π) and column 0
-(θ = -π) are neighbours directly behind the ego. Zero padding there, as every convolution of the official code
+A full-turn polar BEV map (B, C, N_r, N_θ) is periodic along its columns: column N_θ - 1 (θ just below π) and
+column 0 (θ = -π) are neighbours directly behind the ego. Zero padding there, as every convolution of the official code
 does (facts §4: "no circular padding anywhere"), cuts the map open at the seam: objects straddling it are seen
 as two truncated halves, and the network is not rotation-equivariant at that azimuth. `pad_bev` pads columns
 circularly (wrap-around) and rows with zeros (radius is not periodic). With `circular_azimuth=False` it is
-plain zero padding — the Cartesian grid, or to reproduce the official code.
+plain zero padding — the Cartesian grid, a polar grid over a partial azimuth range (`PolarGrid.periodic` false:
+its two ends are edges, `ModelConfig.grid.circular` is then false whatever `circular_azimuth` says), or to
+reproduce the official code.
 
 With circular padding, a stride-1 `BEVConv2d` commutes with `torch.roll` along the columns exactly; a stride-s
 conv maps a roll by s·k columns to a roll by k (when s divides N_θ). `upsample_bev` does the same for bilinear
@@ -26,8 +28,9 @@ def _pair(p: int | tuple[int, int]) -> tuple[int, int]:
 
 
 def circular_default(grid: BEVGrid) -> bool:
-    """The default `circular_azimuth` for a grid: on for polar grids, off for Cartesian ones."""
-    return getattr(grid, "kind", "") == "polar"
+    """The default `circular_azimuth` for a grid: on for polar grids over a full turn, off for Cartesian ones and
+    for a partial azimuth range (it has two ends, not a seam)."""
+    return getattr(grid, "kind", "") == "polar" and bool(getattr(grid, "periodic", False))
 
 
 def pad_bev(

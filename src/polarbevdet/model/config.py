@@ -18,7 +18,7 @@ from typing import Any, Literal, Sequence
 
 from polarbevdet.errors import UserError
 from polarbevdet.utils import strict_json, typed_config
-from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
+from polarbevdet.geometry.grids import CartesianGrid, PolarGrid, check_azimuth_range, is_full_turn
 
 if typing.TYPE_CHECKING:  # pragma: no cover
     from polarbevdet.model.frustum import DepthBins
@@ -91,7 +91,12 @@ class DepthConfig:
 @dataclass
 class GridConfig:
     """The BEV grid of a model; its defaults are the grid classes' own (`geometry.grids`: the paper's polar
-    256 azimuth x 64 radius bins over 0-51.2 m and its Cartesian twin 128 x 128 over ±51.2 m), written once there."""
+    256 azimuth x 64 radius bins over 0-51.2 m and its Cartesian twin 128 x 128 over ±51.2 m), written once there.
+
+    `azimuth_range` = (θ0, θ1) in radians, θ0 ∈ [-π, π), θ0 < θ1 ≤ θ0 + 2π: the polar columns cover [θ0, θ1). The
+    default full turn (-π, π) is periodic; a partial range (the authors' Waymo grid: ±0.64π) has two ends, and on
+    it `circular_azimuth` has nothing to wrap: every BEV convolution, heatmap and temporal alignment then uses zeros
+    beyond the ends (`circular` is False), whatever `circular_azimuth` says (docs/conventions.md)."""
 
     kind: GridKind = "polar"
     n_azimuth: int = PolarGrid.n_azimuth  # polar columns
@@ -107,18 +112,26 @@ class GridConfig:
     z_min: float = PolarGrid.z_min  # (the same z window for both kinds)
     z_max: float = PolarGrid.z_max
     circular_azimuth: bool = True  # periodic padding along θ for polar maps (official code: zero padding)
+    azimuth_range: tuple[float, float] = (PolarGrid.theta_min, PolarGrid.theta_max)  # polar [θ0, θ1), radians
 
     def build(self) -> PolarGrid | CartesianGrid:
         if self.kind == "polar":
+            theta_min, theta_max = self.azimuth_range
             return PolarGrid(n_azimuth=self.n_azimuth, n_radius=self.n_radius, r_min=self.r_min,
-                             r_max=self.r_max, z_min=self.z_min, z_max=self.z_max)
+                             r_max=self.r_max, z_min=self.z_min, z_max=self.z_max, theta_min=theta_min,
+                             theta_max=theta_max)
         return CartesianGrid(n_x=self.n_x, n_y=self.n_y, x_min=self.x_min, x_max=self.x_max,
                              y_min=self.y_min, y_max=self.y_max, z_min=self.z_min, z_max=self.z_max)
 
     @property
     def circular(self) -> bool:
-        """Whether BEV convolutions wrap along columns (only ever for the polar grid)."""
-        return self.kind == "polar" and self.circular_azimuth
+        """Whether BEV convolutions wrap along columns: only a polar grid over a full turn, with `circular_azimuth`."""
+        return self.kind == "polar" and self.circular_azimuth and self.full_turn
+
+    @property
+    def full_turn(self) -> bool:
+        """The polar azimuth range is a whole turn (periodic columns; `geometry.grids.PolarGrid.periodic`)."""
+        return is_full_turn(*self.azimuth_range)
 
 
 @dataclass
@@ -302,6 +315,9 @@ def validate_config(cfg: ModelConfig) -> ModelConfig:
     if g.kind == "polar" and (g.n_azimuth <= 0 or g.n_radius <= 0 or not 0 <= g.r_min < g.r_max):
         raise UserError(f"grid: invalid polar grid n_azimuth={g.n_azimuth} n_radius={g.n_radius} "
                         f"r=[{g.r_min}, {g.r_max})")
+    why = check_azimuth_range(*g.azimuth_range)
+    if why is not None:
+        raise UserError(f"grid.azimuth_range={g.azimuth_range[0]!r},{g.azimuth_range[1]!r} (radians): {why}")
     if g.kind == "cartesian" and (g.n_x <= 0 or g.n_y <= 0 or g.x_min >= g.x_max or g.y_min >= g.y_max):
         raise UserError("grid: invalid Cartesian grid extents or sizes")
     if g.z_min >= g.z_max:

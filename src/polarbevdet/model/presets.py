@@ -9,6 +9,7 @@ their validation are `model.config`.
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 from polarbevdet.errors import UserError
@@ -240,6 +241,41 @@ def paper_r101_cartesian_single_frame() -> ModelConfig:
     return _r101(paper_r50_cartesian(), "paper-r101-cartesian-single-frame")
 
 
+# The authors' Waymo grid (facts §8, `polarbevdet_waymo/r101_832x1920_24e.py`): five cameras covering the front and
+# sides, azimuth ±0.64π in 256 bins (π/200 each), radius 0-75 m in 96 bins, z -3...4 m, 8 history frames.
+WAYMO_AZIMUTH = (-0.64 * math.pi, 0.64 * math.pi)
+
+
+def waymo_r101_polar() -> ModelConfig:
+    """The authors' Waymo configuration (config only, needs GPUs): the paper's temporal + stereo R101 model at
+    832 x 1920 on the partial polar grid above (ends, not a seam: zero padding, clipped Gaussians), 8 history
+    frames. Not given by the facts and chosen here: depth bins 1-76 m by 0.5 m (the grid's 75 m radius, the
+    nuScenes step), the stereo branch kept (the nuScenes paper model's). The rig (5 cameras) comes from the data."""
+    cfg = _r101(polarbevdet_r50(), "waymo-r101-polar")
+    cfg.data.image_size = (832, 1920)
+    cfg.grid.n_azimuth, cfg.grid.n_radius = 256, 96
+    cfg.grid.r_min, cfg.grid.r_max = 0.0, 75.0
+    cfg.grid.z_min, cfg.grid.z_max = -3.0, 4.0
+    cfg.grid.azimuth_range = WAYMO_AZIMUTH
+    cfg.temporal.history_frames = 8
+    cfg.depth.start, cfg.depth.stop, cfg.depth.step = 1.0, 76.0, 0.5
+    return cfg
+
+
+def tiny_waymo_polar() -> ModelConfig:
+    """`tiny-polar` on the Waymo grid's field of view, for the CPU: azimuth ±0.64π in 80 columns (2.9°, tiny-polar's
+    2.8°), radius 0-75 m in 48 rows (1.56 m, tiny-polar's 1.6 m), z -3...4 m, 50 depth bins of 1.5 m over 1-76 m.
+    Single frame, as tiny-polar; the rig (e.g. make-synthetic --rig waymo5) comes from the data."""
+    cfg = tiny_polar()
+    cfg.name = "tiny-waymo-polar"
+    cfg.grid.n_azimuth, cfg.grid.n_radius = 80, 48
+    cfg.grid.r_min, cfg.grid.r_max = 0.0, 75.0
+    cfg.grid.z_min, cfg.grid.z_max = -3.0, 4.0
+    cfg.grid.azimuth_range = WAYMO_AZIMUTH
+    cfg.depth.start, cfg.depth.stop, cfg.depth.step = 1.0, 76.0, 1.5
+    return cfg
+
+
 PRESETS: dict[str, Callable[[], ModelConfig]] = {
     "paper-r50-polar": paper_r50_polar,
     "paper-r50-cartesian": paper_r50_cartesian,
@@ -263,6 +299,8 @@ PRESETS: dict[str, Callable[[], ModelConfig]] = {
     "paper-r101-cartesian": paper_r101_cartesian,
     "paper-r101-polar-single-frame": paper_r101_polar_single_frame,
     "paper-r101-cartesian-single-frame": paper_r101_cartesian_single_frame,
+    "waymo-r101-polar": waymo_r101_polar,
+    "tiny-waymo-polar": tiny_waymo_polar,
 }
 
 

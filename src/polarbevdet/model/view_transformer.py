@@ -3,6 +3,8 @@
 lift:  frustum points (u, v, d) of every feature cell and depth bin -> BEV frame (`frustum.frustum_to_bev`);
 bin:   BEV point -> grid cell (polar: θ = atan2(y, x), r = |xy|; Cartesian: x, y), height range collapsed; by
        floor (θ = π wraps to column 0) or the authors' truncation (`binning="truncate"`, `grids_torch.cell_index`);
+       on a partial azimuth range [θ0, θ1) the points beyond either end fall outside the grid (dropped, like
+       points beyond r_max);
 splat: out[b, :, cell] = Σ depth · context over the points of the cell (sum pooling, paper eq. 4–5, `bev_pool`).
 
 The binning (a `PoolingPlan`) depends only on the geometry values. It is cached, keyed on the exact values of

@@ -4,11 +4,14 @@ A box is `(x, y, z, l, w, h, yaw, vx, vy)` in the BEV frame (docs/conventions.md
 the regression targets of the head at the box's centre cell and back; `decode(encode(b)) == b` exactly up
 to floating-point rounding (tests/test_box_coder.py).
 
-Polar (paper "Polar Detection Head", official_implementation_facts §5), on a `PolarGrid`:
+Polar (paper "Polar Detection Head", official_implementation_facts §5), on a `PolarGrid` over [θ0, θ1):
     θ = atan2(y, x) ∈ [-π, π),  r = √(x² + y²)
-    u = (θ + π) / Δθ,  v = (r - r_min) / Δr         (continuous column / row coordinates)
+    u = off(θ) / Δθ,  v = (r - r_min) / Δr         (continuous column / row coordinates; off(θ) = θ - θ0 folded
+                                                     as `PolarGrid.azimuth_offset`: θ + π on the default grid)
     col = ⌊u⌋, row = ⌊v⌋,  offset = (u - col, v - row) ∈ [0, 1)²   (relative to the cell's LOWER edge,
                                                                      as the authors do; not its centre)
+    decode: θ = θ0 + (col + offset)·Δθ. A full turn clamps col to N_θ - 1; on a partial range a centre
+    beyond either end is not a target (`valid` false), like a radius beyond r_max.
     rot = (sin α_p, cos α_p) with α_p = yaw - θ
     vel = (v_r, v_θ) = |v|·(cos, sin)(α_vel - θ)     (the authors' channel order [v_r, v_θ])
 Cartesian (CenterPoint), on a `CartesianGrid`: u = (x - x_min)/Δx, v = (y - y_min)/Δy, offset as above,
@@ -29,6 +32,7 @@ import torch
 from torch import Tensor
 
 from polarbevdet.geometry.grids import CartesianGrid, PolarGrid
+from polarbevdet.geometry.grids_torch import azimuth_offset
 
 TWO_PI = 2.0 * math.pi
 
@@ -98,7 +102,7 @@ class PolarBoxCoder:
         x, y, z, l, w, h, yaw, vx, vy = _split_boxes(boxes)
         g = self.grid
         theta, r = self.azimuth_radius(boxes[:, :2])  # M
-        col, o_col, col_ok = _cell((theta + math.pi) / g.azimuth_step, g.n_azimuth, clamp=True)
+        col, o_col, col_ok = _cell(azimuth_offset(g, theta) / g.azimuth_step, g.n_azimuth, clamp=g.periodic)
         row, o_row, row_ok = _cell((r - g.r_min) / g.radius_step, g.n_radius, clamp=False)
         alpha = yaw - theta  # M  heading relative to the ray through the centre
         cos_t, sin_t = torch.cos(theta), torch.sin(theta)
@@ -119,7 +123,7 @@ class PolarBoxCoder:
                vel: Tensor) -> Tensor:
         """Inverse of `encode`. Cell indices (...), channels (..., c) -> boxes (..., 9). Works on top-k gathers."""
         g = self.grid
-        theta = (col.to(reg.dtype) + reg[..., 0]) * g.azimuth_step - math.pi  # ...
+        theta = (col.to(reg.dtype) + reg[..., 0]) * g.azimuth_step + g.theta_min  # ...
         r = g.r_min + (row.to(reg.dtype) + reg[..., 1]) * g.radius_step  # ...
         cos_t, sin_t = torch.cos(theta), torch.sin(theta)
         yaw = wrap_angle(torch.atan2(rot[..., 0], rot[..., 1]) + theta)

@@ -5,9 +5,9 @@ Architecture (official_implementation_facts §2 `Polar_CenterHead` / `SeparateHe
     one branch per output, `num_convs` = 2: conv3×3 share → head_channels + BN + ReLU, then a final
     conv (kernel `final_kernel` = 3, bias) to the output channels:
         heatmap K = 10 (bias −2.19), reg 2, height 1, dim 3, rot 2, vel 2.
-All convolutions are `BEVConv2d`: on the polar grid with `circular_azimuth=True` they pad the azimuth axis
+All convolutions are `BEVConv2d`: on a full-turn polar grid with `circular_azimuth=True` they pad the azimuth axis
 (columns) periodically, so the head sees across the ±π seam; zero padding otherwise (Cartesian grid, or
-the authors' behaviour with the flag off).
+the authors' behaviour with the flag off, or a partial azimuth range, which has ends).
 
 The parameterisation is chosen by the grid (`make_box_coder`): polar targets on a `PolarGrid`, Cartesian
 targets on a `CartesianGrid`. Losses (facts §2):
@@ -66,6 +66,23 @@ class SeparateBranch(nn.Sequential):
         super().__init__(*layers)
 
 
+POST_CENTER_MARGIN = 10.0  # m beyond the grid's xy extent (the authors' nuScenes range: ±61.2 m for a 51.2 m grid)
+POST_CENTER_Z = (-10.0, 10.0)
+
+
+def default_post_center_range(grid: PolarGrid | CartesianGrid) -> tuple[float, ...]:
+    """(x0, y0, z0, x1, y1, z1) a decoded centre must lie in: the grid's xy extent (polar: ±r_max, whatever its
+    azimuth range) plus `POST_CENTER_MARGIN`, z in `POST_CENTER_Z`. For the 51.2 m grids of every nuScenes preset this
+    is the authors' (-61.2, -61.2, -10, 61.2, 61.2, 10); a 75 m (Waymo) grid keeps its far boxes (±85 m)."""
+    m = POST_CENTER_MARGIN
+    if isinstance(grid, PolarGrid):
+        x0 = y0 = -grid.r_max - m
+        x1 = y1 = grid.r_max + m
+    else:
+        x0, y0, x1, y1 = grid.x_min - m, grid.y_min - m, grid.x_max + m, grid.y_max + m
+    return (x0, y0, POST_CENTER_Z[0], x1, y1, POST_CENTER_Z[1])
+
+
 class CenterHead(nn.Module):
     def __init__(
         self,
@@ -90,7 +107,7 @@ class CenterHead(nn.Module):
         top_k: int = 500,
         nms_iou: float = 0.2,
         nms: NMSConfig | None = None,
-        post_center_range: tuple[float, ...] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0),
+        post_center_range: tuple[float, ...] | None = None,  # None: `default_post_center_range(grid)`
     ) -> None:
         super().__init__()
         if len(code_weights) != 10:
@@ -99,7 +116,8 @@ class CenterHead(nn.Module):
         self.grid = grid
         self.coder = make_box_coder(grid)
         self.num_classes = num_classes
-        self.circular = bool(circular_azimuth) and isinstance(grid, PolarGrid)
+        # a partial azimuth range has ends: nothing wraps there, whatever circular_azimuth says
+        self.circular = bool(circular_azimuth) and isinstance(grid, PolarGrid) and grid.periodic
         self.heatmap_weight = heatmap_weight
         self.reg_weight = reg_weight
         self.velocity_weight = velocity_weight
@@ -108,6 +126,8 @@ class CenterHead(nn.Module):
         self.gaussian_overlap = gaussian_overlap
         self.max_objs = max_objs
         nms_cfg = NMSConfig(iou_threshold=nms_iou) if nms is None else nms
+        if post_center_range is None:
+            post_center_range = default_post_center_range(grid)
         self.decode_cfg = DecodeConfig(score_threshold=score_threshold, top_k=top_k,
                                        post_center_range=tuple(post_center_range), nms=nms_cfg)
         self.shared = nn.Sequential(

@@ -11,8 +11,10 @@ Radius (official_implementation_facts §5; CenterPoint / CornerNet):
 - the peak is an isotropic Gaussian exp(−(Δrow² + Δcol²) / (2σ²)), σ = (2·radius + 1) / 6, on the
   (2·radius + 1)² window around the centre cell; value exactly 1 at the centre cell; overlapping objects of
   one class take the element-wise maximum.
-- `circular_azimuth=True` (polar grid): columns are periodic, a peak near the seam wraps to the other side
-  of the map. The authors clip at the map edge instead (no wrap); `circular_azimuth=False` reproduces that.
+- `circular_azimuth=True` (polar grid over a full turn): columns are periodic, a peak near the seam wraps to the
+  other side of the map. The authors clip at the map edge instead (no wrap); `circular_azimuth=False` reproduces
+  that. A partial azimuth range (`PolarGrid.periodic` false) has ends: its peaks are always clipped there (the
+  head passes `circular_azimuth=False`), no mass reaches the other end.
 
 `gaussian_radius` — derivation. A box of `height × width` cells; a predicted box whose corners are
 displaced by r cells keeps IoU ≥ o with the GT in the three CornerNet cases:

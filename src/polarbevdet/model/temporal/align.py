@@ -10,22 +10,26 @@ the equations as implemented: docs/temporal.md.
 2. Where each current cell is in the previous map (`sample_coords`): the current **cell centre** (the
    convention of pooling and heads: lower + (index + ½)·step), polar (θ, r) -> (x, y) = r(cos θ, sin θ), the
    motion, back to (θ', r') (θ' ∈ [-π, π)) or (x', y'), then the fractional (column u, row v) of the previous
-   map in which **integer coordinates are cell centres**: u = (θ' + π)/Δθ − ½, v = (r' − r_min)/Δr − ½
-   (Cartesian: u = (x' − x_min)/Δx − ½, v = (y' − y_min)/Δy − ½). `inside` = the point lies in a cell of the
-   previous grid (0 ≤ bin coordinate < N along both axes: the pooling's own rule).
+   map in which **integer coordinates are cell centres**: u = off(θ')/Δθ − ½ with off(θ') = θ' − θ0 folded as
+   `PolarGrid.azimuth_offset` (θ' + π on the default grid), v = (r' − r_min)/Δr − ½ (Cartesian: u = (x' −
+   x_min)/Δx − ½, v = (y' − y_min)/Δy − ½). `inside` = the point lies in a cell of the previous grid (0 ≤ bin
+   coordinate < N along both axes: the pooling's own rule; every θ' of a full turn is inside).
 3. Bilinear sampling (`bilinear_sample`), `columns` =
-   - "wrap": polar maps with `circular_azimuth`: column N_θ − 1 neighbours column 0 across the ±π seam;
-   - "zeros": polar maps without it: zeros beyond the first/last column centre, which reproduces the
+   - "wrap": full-turn polar maps with `circular_azimuth`: column N_θ − 1 neighbours column 0 across the seam;
+   - "zeros": full-turn polar maps without it: zeros beyond the first/last column centre, which reproduces the
      authors' dropped seam samples (their grid_sample pads with zeros);
-   - "clamp": Cartesian maps: the first/last column is repeated (the half cell beyond it is inside the grid).
+   - "clamp": Cartesian maps and partial-azimuth polar maps (whose two ends are edges like a Cartesian
+     map's): the first/last column is repeated (the half cell beyond it is inside the grid).
    Rows are always clamped to the first/last row (the half cell between the last centre and r_max is inside
-   the grid). The result is zero where `inside` is false, i.e. only past r_max (or outside the square).
+   the grid). The result is zero where `inside` is false, i.e. only past r_max, beyond the ends of a partial
+   azimuth range (or outside the square).
 
 The authors' grid (`positions="edge"`, `padding="zeros"`, facts §4 `gen_grid` / `shift_feature`): the current
-cell (i, j) is taken at its lower edge θ = −π + iΔθ, r = r_min + jΔr (Cartesian x_min + iΔx, y_min + jΔy) and the
-previous map is read with integers at those same positions, u = (θ' + π)/Δθ, v = (r' − r_min)/Δr; "zeros" pads
-with zeros beyond the outermost positions (grid_sample's padding): rows, the Cartesian columns, and the polar
-columns unless they wrap; nothing is cut at r_max (the zero row does it). Either switch works alone.
+cell (i, j) is taken at its lower edge θ = θ0 + iΔθ, r = r_min + jΔr (Cartesian x_min + iΔx, y_min + jΔy) and the
+previous map is read with integers at those same positions, u = off(θ')/Δθ, v = (r' − r_min)/Δr; "zeros" pads
+with zeros beyond the outermost positions (grid_sample's padding): rows, the Cartesian columns, the columns of a
+partial azimuth range, and full-turn polar columns unless they wrap; nothing is cut at r_max or at the azimuth
+ends (the zero row / columns do it). Either switch works alone.
 
 The fast path pads the map by one column each side (circular, zeros or replicated) and one row each side
 (replicated, or zeros), then calls `F.grid_sample(align_corners=True)`; every sample then lies inside the padded
@@ -38,14 +42,13 @@ whatever the map's dtype (a bf16 map of a bf16 training step is promoted; the re
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 import torch
 import torch.nn.functional as F
 
 from polarbevdet.geometry.grids import BEVGrid, CartesianGrid, PolarGrid
-from polarbevdet.geometry.grids_torch import cartesian_to_polar, cell_centres
+from polarbevdet.geometry.grids_torch import azimuth_offset, cartesian_to_polar, cell_centres
 from polarbevdet.model.circular import pad_bev
 from polarbevdet.model.precision import float32_region, to_float32
 
@@ -79,9 +82,9 @@ def transform_xy(prev_T_cur: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
 
 def cell_edges(grid: BEVGrid, device=None) -> torch.Tensor:
     """(rows, cols, 2) float64 xy of every cell's lower edge (the authors' `gen_grid` positions): polar
-    (−π + iΔθ, r_min + jΔr) as xy, Cartesian (x_min + iΔx, y_min + jΔy)."""
+    (θ0 + iΔθ, r_min + jΔr) as xy, Cartesian (x_min + iΔx, y_min + jΔy)."""
     if isinstance(grid, PolarGrid):
-        theta = -math.pi + torch.arange(grid.n_azimuth, dtype=torch.float64, device=device) * grid.azimuth_step
+        theta = grid.theta_min + torch.arange(grid.n_azimuth, dtype=torch.float64, device=device) * grid.azimuth_step
         r = grid.r_min + torch.arange(grid.n_radius, dtype=torch.float64, device=device) * grid.radius_step
         rr, tt = torch.meshgrid(r, theta, indexing="ij")  # N_r, N_θ
         return torch.stack([rr * torch.cos(tt), rr * torch.sin(tt)], dim=-1)
@@ -112,9 +115,11 @@ def sample_coords(grid: BEVGrid, prev_T_cur: torch.Tensor, *, to_polar=cartesian
     xy = transform_xy(prev_T_cur, points.reshape(1, rows * cols, 2))  # B, R·C, 2  in the previous BEV frame
     if isinstance(grid, PolarGrid):
         theta, r = to_polar(xy)  # B, R·C each; θ ∈ [-π, π)
-        bin_u = (theta + math.pi) / grid.azimuth_step  # ∈ [0, N_θ]
+        bin_u = azimuth_offset(grid, theta) / grid.azimuth_step  # full turn: ∈ [0, N_θ]
         bin_v = (r - grid.r_min) / grid.radius_step
-        inside = (bin_v >= 0) & (bin_v < grid.n_radius)  # r ∈ [r_min, r_max); every θ is inside
+        inside = (bin_v >= 0) & (bin_v < grid.n_radius)  # r ∈ [r_min, r_max); every θ of a full turn is inside
+        if not grid.periodic:
+            inside = inside & (bin_u >= 0) & (bin_u < grid.n_azimuth)  # within [θ0, θ1) (no &=: ONNX)
     elif isinstance(grid, CartesianGrid):
         bin_u = (xy[..., 0] - grid.x_min) / grid.x_step
         bin_v = (xy[..., 1] - grid.y_min) / grid.y_step
@@ -127,9 +132,9 @@ def sample_coords(grid: BEVGrid, prev_T_cur: torch.Tensor, *, to_polar=cartesian
 
 
 def column_mode(grid: BEVGrid, circular_azimuth: bool, padding: Padding = "inside") -> ColumnMode:
-    """How columns are read beyond the outer column positions: "wrap" / "zeros" (polar), "clamp" (Cartesian; "zeros"
-    with the authors' zero padding)."""
-    if isinstance(grid, PolarGrid):
+    """How columns are read beyond the outer column positions: "wrap" / "zeros" (full-turn polar), "clamp" (Cartesian
+    and partial-azimuth polar maps; "zeros" with the authors' zero padding)."""
+    if isinstance(grid, PolarGrid) and grid.periodic:
         return "wrap" if circular_azimuth else "zeros"
     return "zeros" if padding == "zeros" else "clamp"
 
@@ -227,9 +232,10 @@ def align_bev(
     """Warp previous BEV maps into the current BEV frame.
 
     history (B, C, rows, cols) laid in the previous frames; prev_T_cur (B, 4, 4) float64 (`relative_motion`);
-    returns (B, C, rows, cols) in the current frame. `circular_azimuth` wraps the ±π seam of polar maps
-    (ignored for Cartesian maps); `reference=True` uses the slow gather instead of grid_sample; `positions` /
-    `padding`: ours ("centre", "inside") or the authors' ("edge", "zeros"), see the module docstring.
+    returns (B, C, rows, cols) in the current frame. `circular_azimuth` wraps the seam of full-turn polar maps
+    (ignored for Cartesian maps and partial azimuth ranges, which have ends); `reference=True` uses the slow gather
+    instead of grid_sample; `positions` / `padding`: ours ("centre", "inside") or the authors' ("edge", "zeros"),
+    see the module docstring.
     """
     if tuple(history.shape[-2:]) != tuple(grid.shape):
         raise ValueError(f"history map {tuple(history.shape[-2:])} does not match the grid {grid.shape}")
