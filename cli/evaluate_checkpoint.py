@@ -37,7 +37,12 @@ def run_checkpoint_eval(*, checkpoint: str, infos: str | None, dataroot: str | N
     bins = parse_distance_bins(distance_bins) if distance_bins is not None else None
     root, ver = resolve_dataroot(dataroot, version)
     resolve_device(device)
-    locate_info_file(infos, split, dataroot=root, version=ver, split_file=sf)  # fails before the model builds
+    info_file = locate_info_file(infos, split, dataroot=root, version=ver, split_file=sf)  # before the model builds
+    if revolve_step:  # a rig the revolving test cannot turn by one slot: one line before any inference
+        from polarbevdet.data.infofiles.infos import load_infos
+        from polarbevdet.inference.revolve import infos_rig
+
+        infos_rig(load_infos(info_file))
     ckpt = resolve_checkpoint(ckpt_path)  # a missing or corrupt checkpoint: one line, nothing written
     if ckpt.skipped_note():  # a torn newest checkpoint of a run directory: one clear line, then the older one
         import sys

@@ -70,7 +70,7 @@ def register(app: typer.Typer) -> None:
         folder = OutputFolder(out, command="revolve-test",  # validates --out before anything is read
                               inputs=[root, Path(infos), *plan.input_paths, *([sf] if sf is not None else [])])
         info_file = run.check()  # the split's info file and the device
-        infos_rig(load_infos(info_file))  # a rig the test cannot turn by one slot: one line, before any inference
+        rig = infos_rig(load_infos(info_file))  # a rig the test cannot turn by one slot: one line, before inference
         plan.load_checkpoints()  # every checkpoint and its model config, before any inference
         with folder as tmp:
             res = run_test(inputs=plan.checkpoints, run=run, out_dir=tmp, revolve_step=revolve_step,
@@ -78,7 +78,7 @@ def register(app: typer.Typer) -> None:
             write_csv(res.table, tmp / CSV_NAME)
         for w in res.warnings:
             print(f"warning: {w}", file=sys.stderr)
-        print_revolve_test(res.table)
+        print_revolve_test(res.table, num_cameras=len(rig.ring) if rig is not None else 6)
         print(f"evaluated {len(plan.checkpoints)} checkpoint(s) x 2 views on {res.n_samples} samples of split "
               f"{split!r} ({ver}); wrote {CSV_NAME} and {', '.join(c.name + '/' for c in plan.checkpoints)} "
               f"(original/ and revolved/ each) to {folder.path}")

@@ -235,6 +235,11 @@ def test_irregular_rigs_are_one_line_errors(which, names, request, cfg, tmp_path
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and err[0].startswith("error: revolve test: the rig is not regular"), err
     assert not (tmp_path / "out").exists()
+    code = cli(["eval", "--checkpoint", fake, "--revolve", "--infos", infos, "--dataroot", root, "--split", "train",
+                "--out", tmp_path / "ev"])  # eval --revolve: the same rule, also before the checkpoint is read
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("error: revolve test: the rig is not regular"), err
+    assert not (tmp_path / "ev").exists()
 
 
 def test_nuscenes_keeps_its_fixed_ring(real_a, cfg):

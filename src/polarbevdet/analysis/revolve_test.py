@@ -95,13 +95,14 @@ def paper_caption() -> str:
             f"Cartesian {c['NDS']:+.3f} NDS / {c['mAP']:+.3f} mAP")
 
 
-def print_revolve_test(table, *, console=None) -> None:
-    """One row per checkpoint and view, the drop rows in bold; the paper's drops in the caption."""
+def print_revolve_test(table, *, num_cameras: int = 6, console=None) -> None:
+    """One row per checkpoint and view, the drop rows in bold; the paper's drops in the caption. `num_cameras`: the
+    rig's (one slot = 360° / N; nuScenes: 60°)."""
     from rich.console import Console
     from rich.table import Table
 
     k, mode = (int(table["revolve_step"].iloc[0]), str(table["revolve_mode"].iloc[0])) if len(table) else (1, "rig")
-    t = Table(title=f"Revolving test: original vs. revolved by {k} slot(s) ({60 * k}°, mode {mode})",
+    t = Table(title=f"Revolving test: original vs. revolved by {k} slot(s) ({360 * k / num_cameras:g}°, mode {mode})",
               caption=f"drop = revolved − original; {paper_caption()}", title_justify="left",
               caption_justify="left")
     for col in ("input", "representation", "view", *METRICS):

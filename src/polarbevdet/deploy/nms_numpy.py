@@ -92,11 +92,14 @@ def rotated_iou_matrix(boxes: np.ndarray, chunk: int = 65536, *, upper: bool = F
     if upper:
         near = np.triu(near, k=1)
     i, j = np.nonzero(near)
-    for s in range(0, i.size, chunk):
-        ii, jj = i[s:s + chunk], j[s:s + chunk]
-        inter = rotated_intersection_area(boxes[ii], boxes[jj])
-        union = boxes[ii, 2] * boxes[ii, 3] + boxes[jj, 2] * boxes[jj, 3] - inter
-        out[ii, jj] = inter / np.maximum(union, 1e-12)
+    # a huge box (an exp() of a large size logit) overflows float32 products to inf / nan, as in torch, where it
+    # passes silently: the same values, without numpy's warnings (tests/deploy/test_decode_numpy.py)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for s in range(0, i.size, chunk):
+            ii, jj = i[s:s + chunk], j[s:s + chunk]
+            inter = rotated_intersection_area(boxes[ii], boxes[jj])
+            union = boxes[ii, 2] * boxes[ii, 3] + boxes[jj, 2] * boxes[jj, 3] - inter
+            out[ii, jj] = inter / np.maximum(union, 1e-12)
     return out
 
 

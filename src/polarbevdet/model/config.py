@@ -248,7 +248,7 @@ class DataConfig:
     image_size: tuple[int, int] = (256, 704)  # (H, W) of the network input (augmented image)
     mean: tuple[float, float, float] = (123.675, 116.28, 103.53)  # RGB, 0-255 scale
     std: tuple[float, float, float] = (58.395, 57.12, 57.375)
-    align_camera_center: bool = True  # BEV origin at the mean xy of the six camera positions (facts §9.1)
+    align_camera_center: bool = True  # BEV origin at the mean xy of the camera positions (facts §9.1)
     filter_empty_gt: bool = True  # drop GT boxes with 0 LiDAR + radar points (as the authors' infos)
     gt_xy_range: tuple[float, float, float, float] = (-51.2, -51.2, 51.2, 51.2)  # x0, y0, x1, y1 in BEV
     depth_stride: int = 16  # LiDAR depth target cell = image-neck feature cell
