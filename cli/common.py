@@ -8,14 +8,12 @@ its type (a path: DIR when the option names a folder, `--out`, `--dataroot`, `--
 float: X; str: TEXT) instead of typer's `<path>` / `<str>`. `use_command_class(app)` applies this to every
 registered subcommand, so commands added later are covered without doing anything.
 
-Input paths: `input_file` turns "a folder where a file is expected", "not found" and "empty string" into
-distinct one-line `UserError`s before any slow work.
+Option values: `batch_size_option` (the one `--batch-size` rule); the rules themselves, and the input-file rule
+(`existing_file`: "a folder where a file is expected", "not found", "empty string"), live in
+`polarbevdet.utils.checks`, where the library's typed requests use them too.
 """
 
 from __future__ import annotations
-
-import os
-from pathlib import Path
 
 import typer
 from typer.core import TyperCommand, TyperGroup
@@ -88,19 +86,3 @@ def _check(rule, option: str):
 def batch_size_option(default: int | None = 4, help: str = "inference batch size.") -> typer.models.OptionInfo:
     """`--batch-size N`: a positive integer (the one rule, `utils.checks.positive_int`)."""
     return typer.Option(default, "--batch-size", metavar="N", help=help, callback=_check("positive_int", "--batch-size"))
-
-
-def input_file(path: str | os.PathLike | None, *, option: str, what: str = "file") -> Path:
-    """`path` if it is an existing, readable file; else a one-line UserError naming `option`."""
-    from polarbevdet.errors import UserError
-
-    if path is None or not str(path).strip():
-        raise UserError(f"{option}: expected a {what} path, got an empty string")
-    p = Path(os.path.expanduser(str(path)))
-    if p.is_dir():
-        raise UserError(f"{option} {path}: is a folder, expected a {what}")
-    if not p.exists():
-        raise UserError(f"{option} {path}: {what} not found")
-    if not os.access(p, os.R_OK):
-        raise UserError(f"{option} {path}: cannot read the {what} (permission denied)")
-    return p

@@ -39,7 +39,7 @@ def register(app: typer.Typer) -> None:
 
         from polarbevdet.errors import UserError
         from polarbevdet.official_conversion import DEFAULT_PRESET, convert_official as convert, write_official
-        from polarbevdet_cli.common import input_file
+        from polarbevdet.utils.checks import existing_file
 
         if to_official:
             if preset is not None or set_ or ema_buffers:
@@ -49,7 +49,7 @@ def register(app: typer.Typer) -> None:
         else:
             if no_ema:
                 raise UserError("--no-ema goes with --to-official (the authors' released weights are the EMA ones)")
-            src = input_file(checkpoint, option="--checkpoint", what="checkpoint file")
+            src = existing_file(checkpoint, option="--checkpoint", what="checkpoint file")
             report = convert(src, out=out, preset=preset or DEFAULT_PRESET, overrides=list(set_ or []),
                              ema_buffers=ema_buffers)
         table = Table(title=f"polarbev convert-official{' --to-official' if to_official else ''}: {report.preset}")

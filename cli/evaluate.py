@@ -88,7 +88,7 @@ def register(app: typer.Typer) -> None:
         from polarbevdet.eval.report import print_report, write_report
         from polarbevdet.eval.results import ResultsValidationError
         from polarbevdet.utils.outdir import OutputFolder
-        from polarbevdet_cli.common import input_file
+        from polarbevdet.utils.checks import existing_file
 
         from polarbevdet.inference.revolve_options import check_revolve_options
 
@@ -133,12 +133,12 @@ def register(app: typer.Typer) -> None:
         if fov == GRID:
             raise UserError("--eval-fov grid needs --checkpoint or --onnx (a results file has no grid); give the "
                             "field of view as AZ0,AZ1,RMAX (degrees, degrees, metres)")
-        res = input_file(results, option="--results", what="results file")
+        res = existing_file(results, option="--results", what="results file")
         from polarbevdet.eval.results import check_results_file_kind
 
         check_results_file_kind(res)  # a checkpoint passed as --results: say so, before any token is looked for
-        sf = input_file(split_file, option="--split-file", what="split file") if split_file is not None else None
-        cfg_file = input_file(config, option="--config", what="config file") if config is not None else None
+        sf = existing_file(split_file, option="--split-file", what="split file") if split_file is not None else None
+        cfg_file = existing_file(config, option="--config", what="config file") if config is not None else None
         folder = OutputFolder(out, command="eval", inputs=[p for p in (res, sf, cfg_file) if p is not None])
         cfg = DetectionConfig.load(cfg_file) if cfg_file is not None else DetectionConfig.default()
         bins = parse_distance_bins(distance_bins) if distance_bins is not None else None

@@ -24,7 +24,7 @@ def run_onnx_eval(*, onnx: str, infos: str | None, dataroot: str | None, version
     from polarbevdet.eval.report import print_report, write_report
     from polarbevdet.data.infofiles.locate import locate_info_file
     from polarbevdet.utils.outdir import OutputFolder
-    from polarbevdet_cli.common import input_file
+    from polarbevdet.utils.checks import existing_file
 
     require("onnxruntime", command="polarbev eval --onnx")
     if infos is None:
@@ -40,8 +40,8 @@ def run_onnx_eval(*, onnx: str, infos: str | None, dataroot: str | None, version
 
         if eval_fov == GRID:  # a Cartesian export: one line now, not after the inference
             grid_fov(spec.grid(), source=f"the grid of {spec.model_path}")
-    sf = input_file(split_file, option="--split-file", what="split file") if split_file is not None else None
-    cfg_file = input_file(config, option="--config", what="config file") if config is not None else None
+    sf = existing_file(split_file, option="--split-file", what="split file") if split_file is not None else None
+    cfg_file = existing_file(config, option="--config", what="config file") if config is not None else None
     folder = OutputFolder(out, command="eval", inputs=[p for p in (sf, cfg_file, spec.model_path, spec.path)
                                                        if p is not None])
     cfg = DetectionConfig.load(cfg_file) if cfg_file is not None else DetectionConfig.default()

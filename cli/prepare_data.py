@@ -43,12 +43,12 @@ def register(app: typer.Typer) -> None:
         from polarbevdet.data.infofiles.prepare import prepare_data as run, summary_table
         from polarbevdet.errors import UserError
         from polarbevdet.utils.outdir import check_out_dir
-        from polarbevdet_cli.common import input_file
+        from polarbevdet.utils.checks import existing_file
 
         if splits is not None and split_file is not None:
             raise UserError("give either --splits or --split-file, not both")
         check_out_dir(out)  # before anything is read (prepare_data checks again, with its inputs)
-        sf = input_file(split_file, option="--split-file", what="split file") if split_file is not None else None
+        sf = existing_file(split_file, option="--split-file", what="split file") if split_file is not None else None
         root, ver = resolve_dataroot(dataroot, version)
         summary = run(root, ver, out, splits=splits, split_file=sf, tables_only=tables_only, reference=reference,
                       cameras=cameras)

@@ -56,12 +56,12 @@ def register(app: typer.Typer) -> None:
         from polarbevdet.inference.revolve import infos_rig
         from polarbevdet.inference.revolve_options import check_revolve_options
         from polarbevdet.utils.outdir import OutputFolder
-        from polarbevdet_cli.common import input_file
+        from polarbevdet.utils.checks import existing_file
 
         if not checkpoint:
             raise UserError("--checkpoint: give at least one checkpoint as NAME=C (e.g. --checkpoint polar=runs/p)")
         check_revolve_options(revolve=True, step=revolve_step, mode=revolve_mode)  # the rule eval --revolve uses
-        sf = input_file(split_file, option="--split-file", what="split file") if split_file is not None else None
+        sf = existing_file(split_file, option="--split-file", what="split file") if split_file is not None else None
         root, ver = resolve_dataroot(dataroot, version)
         run = SplitRun(infos=Path(infos), dataroot=root, version=ver, split=split, split_file=sf, batch_size=batch_size,
                        device=device)

@@ -1,6 +1,6 @@
 """`polarbev visualize`: pictures of key frames (the rig's cameras with projected wireframes + a BEV panel).
 
-Thin layer: options -> `polarbevdet.analysis.scene_view` (samples, GT, predictions in ego) ->
+Thin layer: options -> `polarbevdet.analysis.visualize_request` (a validated request) -> `polarbevdet.analysis.scene_view` (samples, GT, predictions in ego) ->
 `polarbevdet.analysis.visualize.render_views` (PNGs, GIF) -> samples.csv and a rich table. The predictions
 come from `--results R.json`, or from `--checkpoint C`: inference of exactly the drawn key frames
 (`scene_view.predict_records`) into `--out`/results_nusc.json, then the same drawing. `--grid-overlay` draws
@@ -53,59 +53,18 @@ def register(app: typer.Typer) -> None:
                                  help="folder for the PNGs, the GIF (--scene) and samples.csv."),
     ) -> None:
         """Draw key frames: the cameras with GT/prediction wireframes and a bird's-eye view."""
-        import math
-
-        from polarbevdet.analysis.report import print_visualized, write_csv
-        from polarbevdet.analysis.scene_view import load_views, select_records
-        from polarbevdet.analysis.visualize import overlay_grid, render_views
-        from polarbevdet.data.nuscenes.dataroot import default_dataroot, detect_version
-        from polarbevdet.errors import UserError
+        from polarbevdet.analysis.report import print_visualized
+        from polarbevdet.analysis.visualize_request import build_visualize_request, run_visualize, visualize_inputs
         from polarbevdet.utils.outdir import OutputFolder
 
-        if (sample is None) == (scene is None):
-            raise UserError("give exactly one of --sample TOKEN and --scene NAME")
-        if not math.isfinite(score_thr):
-            raise UserError(f"--score-thr {score_thr}: expected a finite number")
-        from polarbevdet_cli.common import input_file
-
-        if results is not None and checkpoint is not None:
-            raise UserError("--results and --checkpoint: give one source of predictions, not both")
-        if results is not None:
-            results = input_file(results, option="--results", what="results file")
-        if checkpoint is not None and not checkpoint.exists():
-            raise UserError(f"--checkpoint {checkpoint}: checkpoint not found")
-        root = dataroot if dataroot is not None else default_dataroot()
-        inputs = [root] + [p for p in (results, checkpoint) if p is not None]
-        folder = OutputFolder(out, command="visualize", inputs=inputs)  # validates --out before any work
-        ckpt, model_config = None, None
-        if checkpoint is not None:
-            from polarbevdet.checkpoint import resolve_checkpoint
-            from polarbevdet.utils.device import resolve_device
-
-            resolve_device(device)
-            ckpt = resolve_checkpoint(checkpoint)  # a missing or corrupt checkpoint: one line, nothing written
-            model_config = ckpt.model_config()
-        ver = version if version is not None else detect_version(root)
-        tables, records = select_records(dataroot=root, version=ver, sample=sample, scene=scene)
-        label = f"scene {scene}" if scene is not None else "key frame"  # in messages: "of the drawn ..."
-        views = None
-        if ckpt is None:
-            views = load_views(records=records, tables=tables, results=results, score_thr=score_thr, label=label)
-        import pandas as pd
-
-        gif = f"{scene}.gif" if scene is not None else None
+        folder = OutputFolder(out, command="visualize",  # validates --out before anything is read
+                              inputs=visualize_inputs(dataroot=dataroot, results=results, checkpoint=checkpoint))
+        req = build_visualize_request(dataroot=dataroot, version=version, sample=sample, scene=scene, results=results,
+                                      checkpoint=checkpoint, batch_size=batch_size, device=device,
+                                      score_thr=score_thr, grid_overlay=grid_overlay, gt_labels=gt_labels)
         with folder as tmp:
-            if ckpt is not None:
-                from polarbevdet.analysis.scene_view import predict_records
-
-                made = predict_records(checkpoint=ckpt, records=records, dataroot=root,
-                                       out_path=tmp / "results_nusc.json", batch_size=batch_size, device=device)
-                views = load_views(records=records, tables=tables, results=made, score_thr=score_thr, label=label)
-            grid = overlay_grid(model_config) if grid_overlay else None  # the checkpoint model's, else PolarGrid()
-            rows = render_views(views, dataroot=root, out_dir=tmp, grid_overlay=grid, label_gt=gt_labels,
-                                gif_name=gif)
-            write_csv(pd.DataFrame(rows), tmp / "samples.csv")
+            rows = run_visualize(req, tmp)
         print_visualized(rows)
-        extra = f" and {gif}" if gif else ""
-        made = ", results_nusc.json" if ckpt is not None else ""
+        extra = f" and {req.gif_name}" if req.gif_name else ""
+        made = ", results_nusc.json" if req.checkpoint is not None else ""
         print(f"wrote {len(rows)} PNG(s){extra}{made} and samples.csv to {out}")

@@ -5,6 +5,9 @@ authors' value (docs/model.md, "Where we differ").
 Every number of the paper presets comes from `../shared/specs/official_implementation_facts.md` §2–3 (the
 authors' `r50_704x256_24e.py`) or the paper's Implementation Details; where we deviate it says so. The types and
 their validation are `model.config`.
+
+Each `*-cartesian` preset is its polar twin with `grid.kind` changed, written out as a function of its own (the
+repeated shape is deliberate: every preset name leads to a function that says what it is).
 """
 
 from __future__ import annotations
