@@ -397,7 +397,8 @@ def write_report(rows: list[dict], curves: dict, report: Path, *, x_axis: str = 
     for a in (ax, av):
         a.set_xlabel("optimiser steps" if x_axis == "step" else "training minutes (2 CPU cores)")
         a.grid(True, alpha=0.3)
-        a.legend()
+        if a.get_legend_handles_labels()[0]:  # (no velocity ratio under --eval-fov: no zero-velocity reference)
+            a.legend()
     fig.tight_layout()
     fig.savefig(report / "heldout_map_curve.png", dpi=110)
 
