@@ -7,6 +7,7 @@ several test modules live in `tests/helpers/` (put on `sys.path` here), oracle s
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -23,6 +24,12 @@ DEVKIT_SCRIPTS = Path(__file__).resolve().parent / "devkit"  # oracle scripts ru
 HELPERS = Path(__file__).resolve().parent / "helpers"  # shared test helpers (metric_tables, metric_cases, ...)
 if str(HELPERS) not in sys.path:
     sys.path.insert(0, str(HELPERS))
+
+# A shell starts a background job (`pytest ... &` without job control) with SIGINT ignored, and Python then keeps it
+# ignored, in this process and in every child: the Ctrl-C tests would see nothing. They test our handling of Ctrl-C,
+# so the suite starts from Python's own default whatever the launcher did.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _require(path: Path) -> Path:
