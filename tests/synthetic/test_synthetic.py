@@ -80,6 +80,30 @@ def test_same_config_gives_identical_bytes_whatever_the_workers(tmp_path):
     assert c["v1.0-synth/sample_annotation.json"] != a["v1.0-synth/sample_annotation.json"]
 
 
+def test_a_finished_pool_is_closed_not_terminated(tmp_path, monkeypatch):
+    """The normal path lets the workers leave on close()'s sentinels; terminate() (SIGTERM while a worker may be
+    blocked on the task queue's lock) is for errors and Ctrl-C only: it once left the demo waiting forever."""
+    import multiprocessing.pool
+
+    calls = []
+    real_terminate = multiprocessing.pool.Pool.terminate
+    monkeypatch.setattr(multiprocessing.pool.Pool, "terminate",
+                        lambda self: (calls.append("terminate"), real_terminate(self))[1])
+    cfg = TINY.with_overrides(scenes=2, samples_per_scene=2, resolution=(160, 90), objects_per_scene=30, workers=2)
+    make_synthetic(tmp_path / "ok", cfg)
+    assert calls == [] and (tmp_path / "ok" / "synthetic.json").is_file()
+    import polarbevdet.synthetic.generate as generate
+
+    def fail(*args, **kwargs):
+        raise KeyboardInterrupt  # Ctrl-C in the middle of the generation
+
+    monkeypatch.setattr(generate, "_generate", fail)
+    with pytest.raises(KeyboardInterrupt):
+        make_synthetic(tmp_path / "cut", cfg)
+    assert calls == ["terminate"] and not (tmp_path / "cut").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left
+
+
 def test_layout_and_summary(tiny):
     root, tables, summary = tiny
     assert (root / "synthetic.json").is_file()

@@ -237,12 +237,20 @@ def make_synthetic(out_dir: str | os.PathLike, config: SyntheticConfig = Synthet
     stats: Counter = Counter()
     with folder as tmp:
         pool = _pool(workers)
+        finished = False
         try:
             with _Progress(progress, n_total) as bar:
                 streams = _generate(config, tmp, pool, max(workers, 1) if pool is not None else 1, bar, stats)
+            finished = True
         finally:  # workers stop before the staging folder is installed or removed (Ctrl-C, errors)
             if pool is not None:
-                pool.terminate()
+                # done: every task consumed, the workers leave on close()'s sentinels. terminate() (SIGTERM to each
+                # worker) only on an error or Ctrl-C: on the normal path it once left a worker alive, blocked on the
+                # task queue's lock that terminate() holds, and join() waited for it forever (the demo hung).
+                if finished:
+                    pool.close()
+                else:
+                    pool.terminate()
                 pool.join()
     names, splits, counts = streams
     seconds = time.perf_counter() - t0
