@@ -23,19 +23,17 @@ from polarbevdet.errors import UserError
 @dataclass
 class VisualizeRequest:
     dataroot: Path
-    version: str
     records: list  # the key frames to draw (`scene_view.select_records`)
     tables: Any  # their tables (GT, calibration)
     label: str  # "scene NAME" or "key frame": how messages name what is drawn
-    results: Path | None = None  # a results JSON of predictions, or
-    checkpoint: Any = None  # a `checkpoint.Checkpoint` whose inference of `records` gives them
+    checkpoint: Any = None  # a `checkpoint.Checkpoint` whose inference of `records` gives the predictions
     batch_size: int = 4
     device: str | None = None
     score_thr: float = 0.3
     grid_overlay: bool = False
     gt_labels: bool = False
     gif_name: str | None = None  # "<scene>.gif" for a scene
-    views: Any = None  # without a checkpoint: the drawn frames, read (and checked) when the request is built
+    views: Any = None  # without a checkpoint: the drawn frames with the --results boxes, read (and checked) here
 
 
 def visualize_inputs(*, dataroot, results, checkpoint) -> list[Path]:
@@ -81,8 +79,7 @@ def build_visualize_request(*, dataroot: str | os.PathLike | None, version: str 
     if ckpt is None:  # a bad results file is an error before anything is written
         views = load_views(records=records, tables=tables, results=results_path, score_thr=score_thr, label=label)
     return VisualizeRequest(
-        dataroot=root, version=ver, records=records, tables=tables, label=label, views=views,
-        results=results_path, checkpoint=ckpt,
+        dataroot=root, records=records, tables=tables, label=label, views=views, checkpoint=ckpt,
         batch_size=batch_size, device=device, score_thr=score_thr, grid_overlay=grid_overlay, gt_labels=gt_labels,
         gif_name=f"{scene}.gif" if scene is not None else None)
 
