@@ -1,11 +1,12 @@
-"""One training step of a preset on one fixed batch: eager NCHW (the baseline), eager channels_last, torch.compile.
+"""One training step of a preset on one fixed batch: eager NCHW (the baseline), channels_last, fused AdamW, bf16, compile.
 
     python scripts/bench_train_step.py [--preset tiny-polar] [--steps 20] [--threads 2] [--compile-mode default]
 
 Each variant starts from the same weights and batch (data_samples/, the preset's image size) and runs warm-up steps
 then `--steps` timed steps of forward + loss + backward + AdamW; the table gives the median step time, the speed-up
 against the baseline, and the largest relative difference of the loss curve from the baseline's over the timed
-steps (equal results: float rounding only). torch.compile's first steps (its compilation) are reported apart.
+steps (equal results: float rounding only; the bf16 autocast row is another precision, so its difference is not
+rounding and it is reported for reference). torch.compile's first steps (its compilation) are reported apart.
 Variants run one after another in this process, interleaved per step block, so machine load moves them alike.
 """
 
@@ -32,17 +33,20 @@ def make_batch(cfg, batch_size: int):
     return collate([ds[i] for i in range(batch_size)])
 
 
-def make_step(cfg, state, *, compile_mode: str | None):
+def make_step(cfg, state, *, compile_mode: str | None, fused: bool = False, bf16: bool = False):
+    import contextlib
+
     from polarbevdet.model.detector import build_model
 
     model = build_model(cfg).train()
     model.load_state_dict(state)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, fused=fused or None)
     forward = torch.compile(model, mode=compile_mode) if compile_mode else model
 
     def step(batch) -> float:
-        out = forward(batch)
-        loss = sum(model.loss(batch, out).values())
+        with torch.autocast("cpu", torch.bfloat16) if bf16 else contextlib.nullcontext():
+            out = forward(batch)
+            loss = sum(model.loss(batch, out).values())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -66,19 +70,22 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     base = get_preset(args.preset)
-    variants = {
-        "eager NCHW (baseline)": (apply_overrides(base, ["image_encoder.channels_last=false"]), None),
-        "eager channels_last": (apply_overrides(base, ["image_encoder.channels_last=true"]), None),
+    nchw, nhwc = (apply_overrides(base, [f"image_encoder.channels_last={v}"]) for v in ("false", "true"))
+    variants = {  # name -> (config, compile mode, fused AdamW, bf16 autocast)
+        "eager NCHW (baseline)": (nchw, None, False, False),
+        "eager channels_last": (nhwc, None, False, False),
+        "channels_last + fused AdamW": (nhwc, None, True, False),
+        "channels_last + bf16 autocast": (nhwc, None, False, True),
     }
     if args.compile_mode != "none":
-        variants[f"torch.compile ({args.compile_mode}), as the preset"] = (base, args.compile_mode)
+        variants[f"torch.compile ({args.compile_mode}), as the preset"] = (base, args.compile_mode, False, False)
     torch.manual_seed(0)
     state = build_model(base).state_dict()
     batch = make_batch(base, args.batch_size)
     steps, times, losses, first = {}, {}, {}, {}
-    for name, (cfg, mode) in variants.items():
+    for name, (cfg, mode, fused, bf16) in variants.items():
         torch.manual_seed(0)
-        steps[name] = make_step(dataclasses.replace(cfg), state, compile_mode=mode)
+        steps[name] = make_step(dataclasses.replace(cfg), state, compile_mode=mode, fused=fused, bf16=bf16)
         t0 = time.perf_counter()
         for _ in range(args.warmup):
             steps[name](batch)

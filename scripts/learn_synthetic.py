@@ -1,7 +1,7 @@
 """Proof that the tiny presets learn: train on one synthetic world, score on a held-out world of another seed.
 
     python scripts/learn_synthetic.py --work /tmp/learn [--minutes 30] [--variants tiny-polar,tiny-cartesian]
-        [--train-scenes 40] [--heldout-scenes 8] [--samples-per-scene 20] [--revolve] [--throughput]
+        [--train-scenes 40] [--train-seed 11] [--heldout-scenes 8] [--samples-per-scene 20] [--revolve] [--throughput]
         [--steps N [--checkpoints 4]] [--threads N] [--rig nuscenes|waymo5|front3|FILE.json] [--eval-fov]
     python scripts/learn_synthetic.py --work /tmp/all --combine /tmp/run-a /tmp/run-b   # one report of both
 
@@ -252,6 +252,9 @@ def main() -> None:
     ap.add_argument("--checkpoint-minutes", type=float, default=5.0)
     ap.add_argument("--variants", default="tiny-polar,tiny-cartesian")
     ap.add_argument("--train-scenes", type=int, default=40)
+    ap.add_argument("--train-seed", type=int, default=TRAIN_SEED,
+                    help=f"make-synthetic seed of the training world (default {TRAIN_SEED}; the held-out world is "
+                         f"always seed {HELDOUT_SEED})")
     ap.add_argument("--heldout-scenes", type=int, default=8)
     ap.add_argument("--samples-per-scene", type=int, default=20)
     ap.add_argument("--revolve", action="store_true")
@@ -286,7 +289,9 @@ def main() -> None:
     if args.combine:
         combine_reports(args.combine, work / "report")
         return
-    train_world = make_world(work, "train_world", seed=TRAIN_SEED, scenes=args.train_scenes, rig=args.rig,
+    if args.train_seed == HELDOUT_SEED:
+        fail(f"--train-seed {args.train_seed}: that is the held-out world's seed; expected another")
+    train_world = make_world(work, "train_world", seed=args.train_seed, scenes=args.train_scenes, rig=args.rig,
                              samples=args.samples_per_scene)
     held_world = make_world(work, "heldout_world", seed=HELDOUT_SEED, scenes=args.heldout_scenes, rig=args.rig,
                             samples=args.samples_per_scene)

@@ -17,7 +17,7 @@ Claims (paper -> the variants that test it):
 - `distance-breakdown` of the polar and Cartesian models (every seed's checkpoint; CSV + PNG): does polar win
   near the ego, where its grid is denser?
 Writes --work/report/{claims.csv, claims.md, claims.json} and --work/report/distance/ (the distance-breakdown
-output). Runs already trained in --work are reused.
+output). Runs already trained in --work are reused, and so are their scores (eval/<run>/row.json).
 """
 
 from __future__ import annotations
@@ -99,10 +99,16 @@ def main(argv: list[str] | None = None) -> int:
                                    steps=args.steps, checkpoints=1, extra_sets=tuple(extra))
             runs[tag] = run
             out = work / "eval" / tag
-            row = {"variant": name, "seed": seed, **ls.evaluate(run, held, out / "final")}
-            if name in ("polar", "cartesian"):
-                rev = ls.evaluate(run, held, out / "revolved", revolve=1)
-                row["NDS_drop"], row["mAP_drop"] = rev["NDS"] - row["NDS"], rev["mAP"] - row["mAP"]
+            row_file = out / "row.json"  # the scores of this run, kept while the run is (delete both to redo)
+            if row_file.is_file() and json.loads(row_file.read_text()).get("step") == \
+                    json.loads((run / "summary.json").read_text())["step"]:
+                row = json.loads(row_file.read_text())
+            else:
+                row = {"variant": name, "seed": seed, **ls.evaluate(run, held, out / "final")}
+                if name in ("polar", "cartesian"):
+                    rev = ls.evaluate(run, held, out / "revolved", revolve=1)
+                    row["NDS_drop"], row["mAP_drop"] = rev["NDS"] - row["NDS"], rev["mAP"] - row["mAP"]
+                row_file.write_text(json.dumps(row, indent=2) + "\n")
             rows.append(row)
             print(f"{tag}: NDS {row['NDS']:.3f} mAP {row['mAP']:.3f} mATE {row['trans_err']:.3f} "
                   f"mAVE {row['vel_err']:.3f}", flush=True)

@@ -9,7 +9,14 @@ import pytest
 import torch
 
 from polarbevdet.data.loading.augment import BDAParams, image_aug_matrix, sample_image_aug, transform_boxes, warp_image
-from polarbevdet.data.loading.dataset import DetectionDataset, bev_frame, collate, depth_target_range, gt_boxes_ego
+from polarbevdet.data.loading.dataset import (
+    DetectionDataset,
+    bev_frame,
+    collate,
+    depth_target_range,
+    gt_boxes_ego,
+    normalize_images,
+)
 from polarbevdet.data.loading.depth_target import depth_map, lidar_to_camera
 from polarbevdet.data.nuscenes.samples import load_samples
 from polarbevdet.data.loading.sensor_io import read_image_rgb, read_lidar_points
@@ -43,7 +50,7 @@ def test_test_mode_item(real_a, records):
     raw = read_image_rgb(real_a / rec.cameras[3].image_path)
     mean, std = np.array(cfg.data.mean, np.float32), np.array(cfg.data.std, np.float32)
     expect = (warp_image(raw, test_aug).astype(np.float32) - mean) / std
-    np.testing.assert_allclose(item.images[3].permute(1, 2, 0).numpy(), expect, atol=1e-5)
+    np.testing.assert_array_equal(item.images[3].permute(1, 2, 0).numpy(), expect)  # bit for bit
     # no BDA: the BEV frame is the key ego shifted by the mean camera position
     keyego_T_cams = np.stack([c.keyego_T_cam(rec.global_T_ego) for c in rec.cameras])
     c = keyego_T_cams[:, :2, 3].mean(0)
@@ -145,6 +152,44 @@ def test_collate(real_a, records):
     assert mixed.depth_target is None
     with pytest.raises(ValueError):
         collate([])
+
+
+def test_normalize_images_is_the_numpy_formula_bit_for_bit():
+    rng = np.random.default_rng(3)
+    images = rng.integers(0, 256, (5, 17, 23, 3), dtype=np.uint8)
+    images[0, 0, 0] = (0, 255, 128)  # the ends of the range
+    mean, std = (123.675, 116.28, 103.53), (58.395, 57.12, 57.375)
+    expect = (images.astype(np.float32) - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
+    got = normalize_images(images, mean, std)
+    assert got.shape == (5, 3, 17, 23) and got.dtype == torch.float32 and got.is_contiguous()
+    np.testing.assert_array_equal(got.numpy(), expect.transpose(0, 3, 1, 2))
+    with pytest.raises(AssertionError):  # the test can tell: another std is another image
+        np.testing.assert_array_equal(normalize_images(images, mean, (1.0, 1.0, 1.0)).numpy(),
+                                      expect.transpose(0, 3, 1, 2))
+
+
+class _Pairs(torch.utils.data.Dataset):
+    def __init__(self, ds):
+        self.ds = ds
+
+    def __len__(self):
+        return 2
+
+    def __getitem__(self, i):
+        return self.ds[i]
+
+
+def test_collate_in_a_worker_is_the_same_batch_in_shared_memory(real_a, records):
+    """A DataLoader worker stacks the images and depth maps straight into shared memory (no second copy when
+    the batch is sent); the values are those of an in-process collate."""
+    cfg = get_preset("tiny-polar")
+    ds = DetectionDataset(records + records, dataroot=real_a, cfg=cfg, train=True, with_depth=True)
+    here = collate([ds[0], ds[1]])
+    loader = torch.utils.data.DataLoader(_Pairs(ds), batch_size=2, num_workers=1, collate_fn=collate)
+    (there,) = list(loader)
+    assert there.images.is_shared() and there.depth_target.is_shared() and not here.images.is_shared()
+    assert torch.equal(there.images, here.images) and torch.equal(there.depth_target, here.depth_target)
+    assert there.images.shape == (2, 6, 3, 128, 352) and there.images.is_contiguous()
 
 
 def test_bad_records(real_a, records):

@@ -10,7 +10,8 @@ import torch
 from polarbevdet.engine.config import (apply_train_overrides, default_recipe, get_recipe, learning_rate,
                                        split_overrides, train_config_from_dict, train_config_to_dict)
 from polarbevdet.engine.ema import ModelEMA
-from polarbevdet.engine.optim import lr_at
+from polarbevdet.engine.config import OptimConfig
+from polarbevdet.engine.optim import build_optimizer, lr_at
 from polarbevdet.errors import UserError
 
 
@@ -90,3 +91,28 @@ def test_stream_groups_with_accumulation_is_refused_for_temporal_models_only():
     with pytest.raises(UserError, match="accumulate=1") as exc:
         TrainData(dataset=None, train_cfg=cfg, ctx=None, temporal=True)
     assert "\n" not in str(exc.value)
+
+
+def test_the_fused_adamw_is_the_loop_adamw_up_to_rounding_and_a_resume_keeps_its_kind():
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(7, 5), torch.nn.ReLU(), torch.nn.Linear(5, 3))
+    twin = torch.nn.Sequential(torch.nn.Linear(7, 5), torch.nn.ReLU(), torch.nn.Linear(5, 3))
+    twin.load_state_dict(net.state_dict())
+    start = {k: v.clone() for k, v in net.state_dict().items()}
+    cfg = OptimConfig(weight_decay=1e-2)
+    fused = build_optimizer(net, cfg, lr=1e-2)
+    loop = torch.optim.AdamW(twin.parameters(), lr=1e-2, betas=cfg.betas, eps=cfg.eps, weight_decay=1e-2)
+    assert fused.param_groups[0]["fused"] is True and not loop.param_groups[0]["fused"]
+    x = torch.randn(16, 7)
+    for _ in range(20):
+        for model, opt in ((net, fused), (twin, loop)):
+            opt.zero_grad()
+            model(x).square().mean().backward()
+            opt.step()
+    moved = max(float((a - b).abs().max()) for a, b in zip(net.state_dict().values(), twin.state_dict().values()))
+    assert moved < 1e-5  # 20 steps of lr 1e-2 moved every weight by ~0.1: the two updates are the same
+    assert all(float((a - b).abs().max()) > 1e-3 for a, b in zip(net.state_dict().values(), start.values()))
+    # a checkpoint of a run saved before the fused kernel resumes with the loop (the state carries the kind)
+    again = build_optimizer(twin, cfg, lr=1e-2)
+    again.load_state_dict(loop.state_dict())
+    assert not again.param_groups[0]["fused"]

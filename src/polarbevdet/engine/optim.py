@@ -22,8 +22,14 @@ from polarbevdet.engine.config import OptimConfig
 
 
 def build_optimizer(model: nn.Module, cfg: OptimConfig, *, lr: float) -> torch.optim.AdamW:
+    """AdamW; the fused kernel (one kernel per parameter instead of about ten) where torch has it for every
+    parameter (float32 on the CPU or CUDA): the same update up to float rounding, and a tiny model's optimiser step
+    drops from 10 to 2.5 ms on 2 CPU cores (docs/results.md §1.9). A resumed run keeps the kind it was saved
+    with (the flag is part of the optimiser state)."""
     params = [p for p in model.parameters() if p.requires_grad]
-    return torch.optim.AdamW(params, lr=lr, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay)
+    fused = bool(params) and all(p.device.type in ("cpu", "cuda") and p.dtype == torch.float32 for p in params)
+    return torch.optim.AdamW(params, lr=lr, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay,
+                             fused=True if fused else None)
 
 
 def effective_warmup(cfg: OptimConfig, total_steps: int) -> int:

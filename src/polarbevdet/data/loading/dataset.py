@@ -177,9 +177,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         out_size = tuple(cfg.data.image_size)
         frame = bev_frame(rec, cfg, sample_bda(rng, cfg=cfg.augment, train=self.train))
 
-        mean = np.asarray(cfg.data.mean, dtype=np.float32)
-        std = np.asarray(cfg.data.std, dtype=np.float32)
-        images, posts, augs = [], [], []
+        warped_all, posts, augs = [], [], []
         for cam in rec.cameras:
             path = self.dataroot / cam.image_path
             img = None
@@ -196,8 +194,7 @@ class DetectionDataset(torch.utils.data.Dataset):
             else:
                 warped_u8 = self.cache.get_or_make(
                     ("image", cam.image_path, aug), lambda: warp_image(self._read_image(path, cam), aug))
-            warped = (warped_u8.astype(np.float32) - mean) / std  # H, W, 3
-            images.append(torch.from_numpy(np.ascontiguousarray(warped.transpose(2, 0, 1))))  # 3, H, W
+            warped_all.append(warped_u8)  # H, W, 3 uint8
         post_T_img = np.stack(posts)  # N, 3, 3
         pix_T_cam = np.stack([c.intrinsics for c in rec.cameras])  # N, 3, 3
 
@@ -207,7 +204,7 @@ class DetectionDataset(torch.utils.data.Dataset):
 
         global_T_ego = np.array(rec.global_T_ego, dtype=np.float64)  # copy: read-only views
         return DetectionItem(
-            images=torch.stack(images),
+            images=normalize_images(np.stack(warped_all), cfg.data.mean, cfg.data.std),  # N, 3, H, W
             pix_T_cam=torch.from_numpy(pix_T_cam),
             post_T_img=torch.from_numpy(post_T_img),
             bev_T_cam=torch.from_numpy(frame.bev_T_cam),
@@ -278,15 +275,38 @@ def dataset_rig(samples: Sequence[SampleRecord]) -> tuple[str, ...]:
     return rig
 
 
+def normalize_images(images_u8: np.ndarray, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
+    """(N, H, W, 3) uint8 RGB -> (N, 3, H, W) float32 (x − mean) / std, contiguous.
+
+    One float32 subtraction and one float32 division per value, as `(x.astype(float32) − mean) / std` in
+    numpy (both correctly rounded, so the values are the same bit for bit), done in place in torch: a data
+    worker spends a few ms per sample here instead of ~20 (numpy's temporaries and a transposing copy)."""
+    c = images_u8.shape[-1]
+    out = torch.from_numpy(images_u8).permute(0, 3, 1, 2).contiguous().float()  # N, 3, H, W (bytes transposed)
+    out.sub_(torch.tensor(mean, dtype=torch.float32).view(1, c, 1, 1))
+    return out.div_(torch.tensor(std, dtype=torch.float32).view(1, c, 1, 1))
+
+
+def _stack(tensors: Sequence[torch.Tensor]) -> torch.Tensor:
+    """torch.stack; inside a DataLoader worker straight into shared memory (what torch's default_collate does),
+    so the batch is not copied a second time when it is sent to the main process."""
+    if torch.utils.data.get_worker_info() is None:
+        return torch.stack(tensors)
+    first = tensors[0]
+    storage = first._typed_storage()._new_shared(len(tensors) * first.numel(), device=first.device)
+    out = first.new(storage).resize_(len(tensors), *first.shape)
+    return torch.stack(tensors, out=out)
+
+
 def collate(items: Sequence[DetectionItem]) -> Batch:
     """Stack items into a `Batch` (GT stays a per-sample list; depth targets only if every item has them)."""
     if not items:
         raise ValueError("collate needs at least one item")
     depth = None
     if all(it.depth_target is not None for it in items):
-        depth = torch.stack([it.depth_target for it in items])  # B, N, Hf, Wf
+        depth = _stack([it.depth_target for it in items])  # B, N, Hf, Wf
     return Batch(
-        images=torch.stack([it.images for it in items]),  # B, N, 3, H, W
+        images=_stack([it.images for it in items]),  # B, N, 3, H, W
         geometry=CameraGeometry(
             pix_T_cam=torch.stack([it.pix_T_cam for it in items]),  # B, N, 3, 3
             post_T_img=torch.stack([it.post_T_img for it in items]),  # B, N, 3, 3
