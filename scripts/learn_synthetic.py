@@ -152,13 +152,34 @@ def evaluate(run_or_ckpt: Path, world, out: Path, *, split: str = "all", revolve
 
     root, infos, split_file = world
     out.mkdir(parents=True, exist_ok=True)
-    r = evaluate_checkpoint(checkpoint=run_or_ckpt, infos=infos / "infos_all.npz", dataroot=root,
-                            version="v1.0-synth", split=split, split_file=split_file, out_dir=out,
-                            revolve_step=revolve, batch_size=4, eval_fov=GRID if fov else None)
-    s = r.result.summary
-    return {"step": r.step, "NDS": s["nd_score"], "mAP": s["mean_ap"],
+    info_file = infos / f"infos_{split}.npz"  # (make_world prepares one file per split of its split file)
+    step, ckpt = _checkpoint_of(run_or_ckpt)
+    results = out / "results_nusc.json"
+    if results.is_file() and results.stat().st_mtime > ckpt.stat().st_mtime and not fov:
+        # this checkpoint's detections are already there (an earlier invocation): score them, do not infer again
+        from polarbevdet.eval.evaluate import evaluate_results
+
+        s = evaluate_results(results, dataroot=root, version="v1.0-synth", split=split,
+                             split_file=split_file).summary
+        speed = None
+    else:
+        r = evaluate_checkpoint(checkpoint=run_or_ckpt, infos=info_file, dataroot=root,
+                                version="v1.0-synth", split=split, split_file=split_file, out_dir=out,
+                                revolve_step=revolve, batch_size=4, eval_fov=GRID if fov else None)
+        s, step, speed = r.result.summary, r.step, r.prediction.samples_per_s
+    return {"step": step, "NDS": s["nd_score"], "mAP": s["mean_ap"],
             **{k: v for k, v in s["tp_errors"].items()}, "AP": s["mean_dist_aps"],
-            "inference_samples_per_s": r.prediction.samples_per_s}
+            "inference_samples_per_s": speed}
+
+
+def _checkpoint_of(run_or_ckpt: Path) -> tuple[int, Path]:
+    """(step, file) of a checkpoint file or of a run directory's newest checkpoint."""
+    from polarbevdet.checkpoint import list_checkpoints
+
+    path = Path(run_or_ckpt)
+    if path.is_dir():
+        return list_checkpoints(path / "checkpoints")[-1]
+    return next((st, p) for st, p in list_checkpoints(path.parent) if p == path)
 
 
 def zero_velocity_vel_err(out: Path, world) -> float:
@@ -197,7 +218,9 @@ def curve(run: Path, world, out: Path, *, fov: bool = False) -> list[dict]:
 
 # ------------------------------------------------------------------------------------------ throughput
 def throughput(preset: str, overrides: list[str], world, *, steps: int = 12) -> dict:
-    """samples/s of a pure compute step on one fixed batch (engine threads) and of a plain torch loop."""
+    """samples/s of a pure compute step on one fixed batch (engine threads) and of a plain torch loop (the model's
+    overrides only: `train.*` ones set the engine's run, which neither of these uses)."""
+    overrides = [o for o in overrides if not o.startswith("train.")]
     code = f"""
 import json, time, torch
 from polarbevdet.data.loading.dataset import DetectionDataset, collate
@@ -281,6 +304,8 @@ def main() -> None:
         fail(f"--checkpoints {args.checkpoints}: expected a positive count")
     if args.threads == 0 or args.threads < -1:
         fail(f"--threads {args.threads}: expected a positive count, or -1 for the engine's policy")
+    if args.train_seed == HELDOUT_SEED:
+        fail(f"--train-seed {args.train_seed}: that is the held-out world's seed; expected another")
     for w in args.combine or ():
         if not (w / "report" / "learn_synthetic.json").is_file():
             fail(f"--combine {w}: no report/learn_synthetic.json there (a finished --work folder is expected)")
@@ -289,8 +314,6 @@ def main() -> None:
     if args.combine:
         combine_reports(args.combine, work / "report")
         return
-    if args.train_seed == HELDOUT_SEED:
-        fail(f"--train-seed {args.train_seed}: that is the held-out world's seed; expected another")
     train_world = make_world(work, "train_world", seed=args.train_seed, scenes=args.train_scenes, rig=args.rig,
                              samples=args.samples_per_scene)
     held_world = make_world(work, "heldout_world", seed=HELDOUT_SEED, scenes=args.heldout_scenes, rig=args.rig,
