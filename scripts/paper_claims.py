@@ -70,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, required=True)
     ap.add_argument("--steps", type=int, default=2400)
     ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="train seeds first-seed .. seeds-1 only (a second process can take some seeds of a variant; "
+                         "the report then has those seeds only, a later run over all of them reuses every run)")
     ap.add_argument("--train-scenes", type=int, default=40)
     ap.add_argument("--heldout-scenes", type=int, default=8)
     ap.add_argument("--samples-per-scene", type=int, default=20)
@@ -77,18 +80,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=-1)
     args = ap.parse_args(argv)
     ls = _learn_synthetic()
+    if args.threads > 0:  # this process scores the runs: as many threads as each run trains with (beside other runs,
+        import torch  # a two-thread evaluation on an oversubscribed machine stalls at every op, results §1.10)
+
+        torch.set_num_threads(args.threads)
     names = [v for v in args.variants.split(",") if v]
     unknown = [v for v in names if v not in VARIANTS]
-    if unknown or args.steps < 1 or args.seeds < 1:
+    if unknown or args.steps < 1 or args.seeds < 1 or not 0 <= args.first_seed < args.seeds:
         ls.fail(f"--variants {unknown[0]}: expected one of {', '.join(VARIANTS)}" if unknown else
-                "--steps and --seeds: expected positive numbers")
+                "--steps and --seeds: expected positive numbers, and 0 <= --first-seed < --seeds")
     work = args.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
     held = ls.make_world(work, "heldout_world", seed=ls.HELDOUT_SEED, scenes=args.heldout_scenes,
                          samples=args.samples_per_scene)
     rows: list[dict] = []
     runs: dict[str, Path] = {}
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.seeds):
         world = ls.make_world(work, f"train_world_s{seed}", seed=ls.TRAIN_SEED + 100 * seed, scenes=args.train_scenes,
                               samples=args.samples_per_scene)
         for name in names:
