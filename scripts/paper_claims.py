@@ -80,8 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=-1)
     args = ap.parse_args(argv)
     ls = _learn_synthetic()
-    if args.threads > 0:  # this process scores the runs: as many threads as each run trains with (beside other runs,
-        import torch  # a two-thread evaluation on an oversubscribed machine stalls at every op, results §1.10)
+    if args.threads > 0:
+        # this process scores the runs with as many threads as each run trains with: beside other runs, a
+        # two-thread evaluation on an oversubscribed machine stalls at every op (docs/results.md §1.10)
+        import torch
 
         torch.set_num_threads(args.threads)
     names = [v for v in args.variants.split(",") if v]
