@@ -49,9 +49,9 @@ def sh(args: list[str], *, log: Path | None = None, env: dict | None = None) -> 
             out.close()
 
 
-def fail(message: str) -> None:
+def fail(message: str, *, prog: str = "learn_synthetic") -> None:
     """A bad argument: one line on stderr, exit status 2, nothing written."""
-    print(f"learn_synthetic: error: {message}", file=sys.stderr)
+    print(f"{prog}: error: {message}", file=sys.stderr)
     raise SystemExit(2)
 
 

@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [v for v in names if v not in VARIANTS]
     if unknown or args.steps < 1 or args.seeds < 1 or not 0 <= args.first_seed < args.seeds:
         ls.fail(f"--variants {unknown[0]}: expected one of {', '.join(VARIANTS)}" if unknown else
-                "--steps and --seeds: expected positive numbers, and 0 <= --first-seed < --seeds")
+                "--steps and --seeds: expected positive numbers, and 0 <= --first-seed < --seeds", prog="paper_claims")
     work = args.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
     held = ls.make_world(work, "heldout_world", seed=ls.HELDOUT_SEED, scenes=args.heldout_scenes,
